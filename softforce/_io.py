@@ -1,0 +1,151 @@
+"""Atomic output files, output-folder locks and run manifests."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from .errors import SoftforceError
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write `data` to `path` through a temporary file in the same folder, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Atomically write a UTF-8 text file."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> None:
+    """Atomically write `obj` as indented JSON."""
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+
+
+@contextlib.contextmanager
+def atomic_savefig(path: str | os.PathLike):
+    """Yield a temporary PNG path; rename it to `path` when the block succeeds."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+class OutputLock:
+    """An exclusive lock file ``DIR/.softforce.lock``; a second run into the same folder is refused.
+
+    A lock left by a process that no longer exists (killed run) is taken over.
+    """
+
+    def __init__(self, out_dir: str | os.PathLike):
+        self.path = Path(out_dir) / ".softforce.lock"
+        self._fd = None
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(2):
+            try:
+                self._fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+                os.write(self._fd, f"{os.getpid()}\n".encode())
+                return self
+            except FileExistsError:
+                pid = _read_pid(self.path)
+                if pid is not None and pid != os.getpid() and _alive(pid):
+                    raise SoftforceError(
+                        f"output folder {self.path.parent} is in use by another softforce run (pid {pid}); "
+                        f"wait for it or choose another --out (remove {self.path} if that run is gone)"
+                    ) from None
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.path)
+        raise SoftforceError(f"could not lock output folder {self.path.parent}")
+
+    def __exit__(self, *exc):
+        if self._fd is not None:
+            os.close(self._fd)
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.path)
+        return False
+
+
+def _read_pid(path: Path):
+    try:
+        return int(path.read_text().strip() or "0") or None
+    except (OSError, ValueError):
+        return None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def versions() -> dict:
+    """Versions of softforce and the libraries whose numbers matter for reproducibility."""
+    import importlib.metadata as md
+
+    out = {"python": sys.version.split()[0]}
+    for name in ["softforce", "jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "optax", "numpy", "scipy"]:
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def write_manifest(out_dir: str | os.PathLike, config: dict, *, seed=None, name: str = "manifest.json") -> None:
+    """Write the configuration, seed, versions and command line of a run next to its outputs."""
+    import jax
+
+    atomic_write_json(
+        Path(out_dir) / name,
+        {
+            "config": config,
+            "seed": seed,
+            "versions": versions(),
+            "command_line": sys.argv,
+            "devices": [str(d) for d in jax.devices()],
+            "created_unix_s": time.time(),
+        },
+    )
