@@ -1,0 +1,340 @@
+"""What every plant shares: parameters, state, observation, sensors, latency, faults and health flags.
+
+A plant is a plain Python object (static under jit) with pure methods
+
+* ``default_params() -> PlantParams``
+* ``reset(params, key, contact_state=None) -> PlantState`` (tool at the preload depth, sensors zeroed)
+* ``rezero(params, state, key) -> PlantState`` (start a new trial on the same sponge: memory carries over)
+* ``step(params, state, v_cmd_mps) -> (PlantState, Observation)`` (one 125 Hz control period)
+
+Subclasses supply the arm's physics (`_init_physics`, `_tool_depth`, `_physics_substep`).
+The caller decides what to jit and vmap: ``jax.vmap(plant.step, in_axes=(p_axes, 0, 0))``.
+
+One-axis convention (tool frame, tool pointing down): ``z`` is along the tool axis,
+positive into the sponge; forces are compressive-positive; ``v_cmd_mps`` positive presses.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from .. import contact as contact_lib
+from ..errors import UsageError, check_range
+from ..sensors import FaultParams, SensorParams, quantize, validate_faults, validate_sensor
+
+__all__ = [
+    "CONTROL_DT_S",
+    "MAX_LATENCY_STEPS",
+    "STATUS_OK",
+    "STATUS_NONFINITE",
+    "STATUS_DIVERGED",
+    "STATUS_PROTECTIVE_STOP",
+    "Observation",
+    "PlantParams",
+    "PlantState",
+    "Plant",
+    "describe_status",
+]
+
+CONTROL_DT_S = 0.008
+MAX_LATENCY_STEPS = 8
+
+STATUS_OK = 0
+STATUS_NONFINITE = 1
+STATUS_DIVERGED = 2
+STATUS_PROTECTIVE_STOP = 4
+
+_STATUS_TEXT = {
+    STATUS_NONFINITE: "non-finite state (NaN or inf)",
+    STATUS_DIVERGED: "diverged (tool further than 0.2 m from the sponge or force above 10 kN)",
+    STATUS_PROTECTIVE_STOP: "protective stop (force limit exceeded)",
+}
+
+DIVERGED_DEPTH_M = 0.2
+DIVERGED_FORCE_N = 1.0e4
+CONTACT_FORCE_THRESHOLD_N = 0.05
+
+
+def describe_status(status: int) -> str:
+    """Human-readable text of a status bit field.
+
+    Examples:
+      >>> describe_status(0)
+      'ok'
+      >>> describe_status(4)
+      'protective stop (force limit exceeded)'
+    """
+    status = int(status)
+    if status == 0:
+        return "ok"
+    return "; ".join(text for bit, text in _STATUS_TEXT.items() if status & bit)
+
+
+@struct.dataclass
+class AxisArmParams:
+    """The arm's velocity-tracking dynamics along the tool axis (identified from the MJX plant).
+
+    m z'' = k (z_sp - z) - c z' - F, with z_sp the integral of the commanded velocity.
+
+    Attributes:
+      mass_kg: effective mass along z (kg).
+      stiffness_n_per_m: servo stiffness along z (N/m).
+      damping_ns_per_m: servo damping along z (N s/m).
+    """
+
+    mass_kg: jax.Array = 20.0
+    stiffness_n_per_m: jax.Array = 3.0e5
+    damping_ns_per_m: jax.Array = 4.0e3
+
+
+@struct.dataclass
+class PlantParams:
+    """Physical parameters of a cell; a pytree, so a batch of cells vmaps.
+
+    Attributes:
+      contact: the contact law (default: `softforce.contact.default_sponge()`).
+      sensor: sensor noise (`SensorParams`).
+      faults: injected faults (`FaultParams`, all off by default).
+      arm: the axis plant's arm dynamics (`AxisArmParams`; the MJX plant uses its MuJoCo model instead).
+      latency_steps: command latency in control samples, in [0, 7].
+      preload_depth_m: tool depth at trial start, the sponge relaxed there (m).
+    """
+
+    contact: contact_lib.HystereticSponge = struct.field(default_factory=contact_lib.default_sponge)
+    sensor: SensorParams = struct.field(default_factory=SensorParams)
+    faults: FaultParams = struct.field(default_factory=FaultParams)
+    arm: AxisArmParams = struct.field(default_factory=AxisArmParams)
+    latency_steps: jax.Array = 2
+    preload_depth_m: jax.Array = 0.006
+
+
+def validate_params(p: PlantParams) -> None:
+    """Check plant parameters before jit; raises `UsageError` naming the field and allowed range."""
+    if not isinstance(p, PlantParams):
+        raise UsageError(f"plant parameters must be a PlantParams (got {type(p).__name__})")
+    contact_lib.validate_law(p.contact, "PlantParams.contact")
+    validate_sensor(p.sensor, "PlantParams.sensor")
+    validate_faults(p.faults, "PlantParams.faults")
+    check_range("PlantParams.arm.mass_kg", p.arm.mass_kg, 0.0, None, low_inclusive=False)
+    check_range("PlantParams.arm.stiffness_n_per_m", p.arm.stiffness_n_per_m, 0.0, None, low_inclusive=False)
+    check_range("PlantParams.arm.damping_ns_per_m", p.arm.damping_ns_per_m, 0.0, None)
+    check_range("PlantParams.latency_steps", p.latency_steps, 0, MAX_LATENCY_STEPS - 1)
+    check_range("PlantParams.preload_depth_m", p.preload_depth_m, 0.0, 0.05)
+
+
+@struct.dataclass
+class Observation:
+    """What one control period returns.
+
+    Attributes:
+      force_n: measured force (N), zeroed at trial start, compressive positive.
+      z_m: measured tool position (m), zeroed at trial start, positive into the sponge.
+      force_true_n: true contact force (N), not zeroed.
+      depth_m: true tool depth below the undeformed sponge top (m).
+      surface_m: depth of the sponge top (m).
+      contact: True while the tool touches the sponge.
+      status: health bit field (`STATUS_*`), sticky.
+    """
+
+    force_n: jax.Array
+    z_m: jax.Array
+    force_true_n: jax.Array
+    depth_m: jax.Array
+    surface_m: jax.Array
+    contact: jax.Array
+    status: jax.Array
+
+
+@struct.dataclass
+class PlantState:
+    """State of a plant; the physics part is plant-specific.
+
+    Attributes:
+      physics: the arm's state (axis: `AxisPhysics`; MJX: `mjx.Data` and servo state).
+      contact: state of the contact law.
+      cmd_buffer: ring buffer of commanded velocities (m/s) for the latency.
+      force_zero_n, z_zero_m: sensor offsets taken at trial start.
+      last_force_n: the last force reading (N), repeated on a dropout.
+      step: control sample index within the trial.
+      key: PRNG key of the sensor noise and faults.
+      status: sticky health bit field; once non-zero the physics freezes.
+      first_bad_step: control sample at which a health flag first rose (-1: never).
+    """
+
+    physics: object
+    contact: dict
+    cmd_buffer: jax.Array
+    force_zero_n: jax.Array
+    z_zero_m: jax.Array
+    last_force_n: jax.Array
+    step: jax.Array
+    key: jax.Array
+    status: jax.Array
+    first_bad_step: jax.Array
+
+
+def _scaled_law(law, factor):
+    if isinstance(law, contact_lib.HystereticSponge):
+        return law.replace(k_eq_n_per_m=law.k_eq_n_per_m * factor, k_branch_n_per_m=law.k_branch_n_per_m * factor)
+    if isinstance(law, contact_lib.KelvinVoigt):
+        return law.replace(stiffness_n_per_m=law.stiffness_n_per_m * factor)
+    return law.replace(stiffness=law.stiffness * factor)
+
+
+def _tree_where(cond, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+class Plant:
+    """Base of the axis and MJX plants (see the module docstring)."""
+
+    dt_s: float = CONTROL_DT_S
+    n_substeps: int = 4
+
+    @property
+    def physics_dt_s(self) -> float:
+        return self.dt_s / self.n_substeps
+
+    def default_params(self) -> PlantParams:
+        return PlantParams()
+
+    # -- subclass hooks -------------------------------------------------------------------------
+    def _init_physics(self, params: PlantParams):
+        raise NotImplementedError
+
+    def _tool_depth(self, params: PlantParams, physics) -> jax.Array:
+        raise NotImplementedError
+
+    def _physics_substep(self, params: PlantParams, physics, v_applied_mps, force_n):
+        raise NotImplementedError
+
+    def _physics_finite(self, physics) -> jax.Array:
+        leaves = [x for x in jax.tree_util.tree_leaves(physics) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
+        return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+    # -- shared logic ---------------------------------------------------------------------------
+    def validate(self, params: PlantParams) -> None:
+        validate_params(params)
+
+    def reset(self, params: PlantParams, key: jax.Array, contact_state=None) -> PlantState:
+        """Tool at the preload depth with the sponge relaxed there; sensors zeroed.
+
+        Args:
+          params: `PlantParams`.
+          key: PRNG key for the sensors.
+          contact_state: carry a sponge's memory over from an earlier trial (default: relaxed).
+        """
+        physics = self._init_physics(params)
+        depth = self._tool_depth(params, physics)
+        cstate = params.contact.init_state(params.preload_depth_m) if contact_state is None else contact_state
+        _, force, _ = params.contact.step(cstate, depth, self.physics_dt_s)
+        state = PlantState(
+            physics=physics,
+            contact=cstate,
+            cmd_buffer=jnp.zeros(MAX_LATENCY_STEPS),
+            force_zero_n=jnp.zeros(()),
+            z_zero_m=jnp.zeros(()),
+            last_force_n=jnp.zeros(()),
+            step=jnp.zeros((), jnp.int32),
+            key=key,
+            status=jnp.zeros((), jnp.int32),
+            first_bad_step=jnp.full((), -1, jnp.int32),
+        )
+        return self._zero_sensors(params, state, depth, force)
+
+    def rezero(self, params: PlantParams, state: PlantState, key: jax.Array) -> PlantState:
+        """Start a new trial where the last one ended: the sponge keeps its memory; sensors re-zeroed."""
+        depth = self._tool_depth(params, state.physics)
+        _, force, _ = params.contact.step(state.contact, depth, self.physics_dt_s)
+        state = state.replace(step=jnp.zeros((), jnp.int32), key=key, cmd_buffer=jnp.zeros(MAX_LATENCY_STEPS))
+        return self._zero_sensors(params, state, depth, force)
+
+    def _zero_sensors(self, params, state, depth, force):
+        key, kf, kz = jax.random.split(state.key, 3)
+        f_noise = params.sensor.force_noise_std_n * jax.random.normal(kf)
+        z_noise = params.sensor.position_noise_std_m * jax.random.normal(kz)
+        return state.replace(
+            key=key,
+            force_zero_n=force + f_noise,
+            z_zero_m=depth + z_noise,
+            last_force_n=jnp.zeros(()),
+        )
+
+    def step(self, params: PlantParams, state: PlantState, v_cmd_mps) -> tuple[PlantState, Observation]:
+        """Advance one control period (8 ms) under a commanded tool velocity (m/s, positive presses)."""
+        faults = params.faults
+        t = state.step
+        key, k_jit, k_fn, k_zn, k_zs, k_zsgn, k_drop, k_fs, k_fsgn = jax.random.split(state.key, 9)
+
+        buf = state.cmd_buffer.at[t % MAX_LATENCY_STEPS].set(jnp.asarray(v_cmd_mps, dtype=state.cmd_buffer.dtype))
+        late = params.latency_steps + (jax.random.uniform(k_jit) < faults.latency_jitter_prob).astype(jnp.int32)
+        late = jnp.minimum(jnp.minimum(late, MAX_LATENCY_STEPS - 1), t)
+        v_applied = buf[(t - late) % MAX_LATENCY_STEPS]
+
+        law = _tree_where((faults.swap_step >= 0) & (t >= faults.swap_step), _scaled_law(params.contact, faults.swap_stiffness_factor), params.contact)
+        offset = jnp.where((faults.slide_step >= 0) & (t >= faults.slide_step), faults.slide_m, 0.0)
+        in_loss = (faults.loss_step >= 0) & (t >= faults.loss_step) & (t < faults.loss_step + faults.loss_samples)
+        offset = offset + jnp.where(in_loss, faults.loss_m, 0.0)
+
+        def substep(carry, _):
+            physics, cstate, _f, _s = carry
+            depth = self._tool_depth(params, physics)
+            cstate, force, surface = law.step(cstate, depth - offset, self.physics_dt_s)
+            physics = self._physics_substep(params, physics, v_applied, force)
+            return (physics, cstate, force, surface + offset), None
+
+        zero = jnp.zeros(())
+        (physics, cstate, force, surface), _ = jax.lax.scan(
+            substep, (state.physics, state.contact, zero, zero), None, length=self.n_substeps
+        )
+        depth = self._tool_depth(params, physics)
+
+        sp = params.sensor
+        f_meas = force - state.force_zero_n + sp.force_noise_std_n * jax.random.normal(k_fn)
+        f_spike = jnp.where(jax.random.uniform(k_fs) < faults.force_spike_prob, faults.force_spike_n, 0.0)
+        f_meas = f_meas + f_spike * jnp.sign(jax.random.uniform(k_fsgn) - 0.5)
+        f_meas = quantize(f_meas, sp.force_resolution_n)
+        dropped = jax.random.uniform(k_drop) < faults.force_dropout_prob
+        f_meas = jnp.where(dropped, state.last_force_n, f_meas)
+        spike = jnp.where(jax.random.uniform(k_zs) < sp.position_spike_prob, sp.position_spike_m, 0.0)
+        z_meas = depth - state.z_zero_m + sp.position_noise_std_m * jax.random.normal(k_zn)
+        z_meas = z_meas + spike * jnp.sign(jax.random.uniform(k_zsgn) - 0.5)
+
+        finite = self._physics_finite(physics) & jnp.isfinite(force) & jnp.all(jnp.isfinite(jnp.asarray(v_cmd_mps)))
+        diverged = (jnp.abs(depth) > DIVERGED_DEPTH_M) | (force > DIVERGED_FORCE_N)
+        new_flags = jnp.where(finite, jnp.where(diverged, STATUS_DIVERGED, 0), STATUS_NONFINITE).astype(jnp.int32)
+        healthy = (state.status == 0) & (new_flags == 0)
+        status = state.status | new_flags
+        first_bad = jnp.where((state.first_bad_step < 0) & (new_flags != 0), t, state.first_bad_step)
+
+        # Once unhealthy, freeze the last healthy physics so nothing non-finite propagates.
+        physics = _tree_where(healthy, physics, state.physics)
+        cstate = _tree_where(healthy, cstate, state.contact)
+        force = jnp.where(healthy, force, 0.0)
+        f_meas = jnp.where(healthy, f_meas, state.last_force_n)
+        depth_obs = jnp.where(healthy, depth, self._tool_depth(params, state.physics))
+        z_meas = jnp.where(healthy, z_meas, depth_obs - state.z_zero_m)
+        surface = jnp.where(healthy, surface, depth_obs)
+
+        new_state = state.replace(
+            physics=physics,
+            contact=cstate,
+            cmd_buffer=buf,
+            last_force_n=f_meas,
+            step=t + 1,
+            key=key,
+            status=status,
+            first_bad_step=first_bad,
+        )
+        obs = Observation(
+            force_n=f_meas,
+            z_m=z_meas,
+            force_true_n=force,
+            depth_m=depth_obs,
+            surface_m=surface,
+            contact=force > CONTACT_FORCE_THRESHOLD_N,
+            status=status,
+        )
+        return new_state, obs

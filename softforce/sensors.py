@@ -1,0 +1,99 @@
+"""Sensors of the cell: the Optoforce z force and the tool position from forward kinematics.
+
+Both are zeroed at trial start, as the real driver does. The force sensor adds
+Gaussian noise and rounds to its resolution (0.1 N), with a straight-through
+gradient so closed loops stay differentiable; the position adds noise and
+occasional spikes. Faults (dropouts, spikes) are switched on through
+`FaultParams`, all off by default.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from .errors import check_range
+
+__all__ = ["SensorParams", "FaultParams", "quantize", "validate_sensor", "validate_faults"]
+
+
+@struct.dataclass
+class SensorParams:
+    """Sensor noise model.
+
+    Attributes:
+      force_noise_std_n: white noise on the force reading (N).
+      force_resolution_n: quantisation step of the force reading (N); 0 disables it.
+      position_noise_std_m: white noise on the tool position (m).
+      position_spike_prob: probability per sample of a position spike.
+      position_spike_m: magnitude of a position spike (m), random sign.
+    """
+
+    force_noise_std_n: jax.Array = 0.03
+    force_resolution_n: jax.Array = 0.1
+    position_noise_std_m: jax.Array = 2e-5
+    position_spike_prob: jax.Array = 0.002
+    position_spike_m: jax.Array = 5e-4
+
+    @classmethod
+    def ideal(cls) -> "SensorParams":
+        """Noise-free, unquantised sensors (for gradients and checks)."""
+        return cls(0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+@struct.dataclass
+class FaultParams:
+    """Faults injected into the simulated cell; all off by default.
+
+    Attributes:
+      force_dropout_prob: probability per sample that the force reading is lost
+        (the driver then repeats the last reading).
+      force_spike_prob: probability per sample of a force spike.
+      force_spike_n: magnitude of a force spike (N), random sign.
+      latency_jitter_prob: probability per sample that the command is one sample late.
+      slide_step: sample at which the sponge slides along z (-1: never).
+      slide_m: how far the sponge top moves at `slide_step` (m, positive: away from the tool).
+      swap_step: sample at which the sponge is swapped for a stiffer one (-1: never).
+      swap_stiffness_factor: stiffness multiplier of the swapped sponge.
+      loss_step: sample at which the sponge is pulled away for `loss_samples` samples (-1: never).
+      loss_samples: duration of the forced contact loss (samples).
+      loss_m: how far the sponge is pulled away during the loss (m).
+    """
+
+    force_dropout_prob: jax.Array = 0.0
+    force_spike_prob: jax.Array = 0.0
+    force_spike_n: jax.Array = 5.0
+    latency_jitter_prob: jax.Array = 0.0
+    slide_step: jax.Array = -1
+    slide_m: jax.Array = 0.002
+    swap_step: jax.Array = -1
+    swap_stiffness_factor: jax.Array = 2.0
+    loss_step: jax.Array = -1
+    loss_samples: jax.Array = 60
+    loss_m: jax.Array = 0.02
+
+
+def quantize(x, resolution):
+    """Round `x` to `resolution` with a straight-through gradient (d/dx = 1); resolution 0 is a no-op."""
+    r = jnp.maximum(resolution, 1e-12)
+    rounded = jnp.where(resolution > 0, jnp.round(x / r) * r, x)
+    return x + jax.lax.stop_gradient(rounded - x)
+
+
+def validate_sensor(p: SensorParams, where="SensorParams") -> None:
+    check_range(f"{where}.force_noise_std_n", p.force_noise_std_n, 0.0, 10.0)
+    check_range(f"{where}.force_resolution_n", p.force_resolution_n, 0.0, 10.0)
+    check_range(f"{where}.position_noise_std_m", p.position_noise_std_m, 0.0, 0.01)
+    check_range(f"{where}.position_spike_prob", p.position_spike_prob, 0.0, 1.0)
+    check_range(f"{where}.position_spike_m", p.position_spike_m, 0.0, 0.1)
+
+
+def validate_faults(p: FaultParams, where="FaultParams") -> None:
+    for name in ["force_dropout_prob", "force_spike_prob", "latency_jitter_prob"]:
+        check_range(f"{where}.{name}", getattr(p, name), 0.0, 1.0)
+    check_range(f"{where}.force_spike_n", p.force_spike_n, 0.0, 1000.0)
+    check_range(f"{where}.swap_stiffness_factor", p.swap_stiffness_factor, 0.0, 100.0, low_inclusive=False)
+    check_range(f"{where}.loss_samples", p.loss_samples, 0, None)
+    for name in ["slide_step", "swap_step", "loss_step"]:
+        check_range(f"{where}.{name}", getattr(p, name), -1, None)
