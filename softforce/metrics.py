@@ -1,0 +1,267 @@
+"""The study's tracking metrics: force MSE for sinusoids, transition periods and steady-state MSE for steps.
+
+The error is ``e = reference - force`` (N). For sinusoids the study reports the
+mean squared error (N^2, `force_mse`). For steps (`step_metrics`) it reports,
+for each step of a trial, the transition period in samples from the step's
+onset until ``|e| < 1 N`` (its definition of steady state), their mean, and the
+MSE in steady state. `count_events` counts events such as contact losses from a
+boolean flag series (rising edges, not flagged samples).
+
+All functions are pure JAX (``jax.jit`` and ``jax.vmap`` work; step onsets are
+integer arrays of static length and may be traced), and accept numpy inputs.
+
+Examples:
+  >>> import numpy as np
+  >>> n = np.arange(30)
+  >>> ref = np.where((n >= 10) & (n < 20), 5.0, 0.0)  # up at 10, down at 20
+  >>> force = np.where((n >= 13) & (n < 22), 5.0, 0.0)  # 3 and 2 samples late
+  >>> m = step_metrics(force, ref, [10, 20])
+  >>> m.transition_samples.tolist(), m.settled.tolist(), float(m.transition_mean), float(m.steady_state_mse)
+  ([3, 2], [True, True], 2.5, 0.0)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from .errors import UsageError, check_range
+
+__all__ = [
+    "StepMetrics",
+    "force_mse",
+    "step_metrics",
+    "count_events",
+    "STEADY_STATE_THRESHOLD_N",
+    "TRANSITION_MODES",
+]
+
+STEADY_STATE_THRESHOLD_N = 1.0
+"""The study's steady-state band: |e| < 1 N."""
+TRANSITION_MODES = ("first_entry", "settle")
+"""How `step_metrics` ends a transition (see there)."""
+
+
+@struct.dataclass
+class StepMetrics:
+    """Metrics of a step response, one entry per step onset.
+
+    Attributes:
+      transition_samples: (n_steps,) int, samples from each onset until the end
+        of the transition; a step that never settles counts its whole segment
+        (to the next onset or the end of the trial), a lower bound.
+      settled: (n_steps,) bool, whether the step reached steady state within its
+        segment.
+      transition_mean: () float, mean of `transition_samples` over all steps
+        (unsettled steps included at their censored length).
+      steady_state_mse: () float, mean squared error (N^2) over the steady-state
+        samples of all steps pooled (from the end of each transition to the
+        next onset); NaN when there are none.
+      steady_state_samples: () int, number of samples pooled in `steady_state_mse`.
+    """
+
+    transition_samples: jax.Array
+    settled: jax.Array
+    transition_mean: jax.Array
+    steady_state_mse: jax.Array
+    steady_state_samples: jax.Array
+
+
+def _is_tracer(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def _shape(x):
+    return tuple(x.shape) if hasattr(x, "shape") else np.shape(x)
+
+
+def _broadcast_shape(**arrays):
+    shapes = {name: _shape(a) for name, a in arrays.items()}
+    try:
+        return np.broadcast_shapes(*shapes.values())
+    except ValueError:
+        txt = ", ".join(f"{k} {v}" for k, v in shapes.items())
+        raise UsageError(f"shapes must broadcast together (got {txt})") from None
+
+
+def _float(x):
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+
+
+def force_mse(force_n, reference_n, mask=None, *, axis: int = -1) -> jax.Array:
+    """Mean squared force error (N^2), ``mean((reference_n - force_n)^2)`` over `axis`.
+
+    Args:
+      force_n: measured force (N), shape ``(..., T)``.
+      reference_n: reference force (N), broadcastable with `force_n`.
+      mask: optional boolean array broadcastable with `force_n`; only samples
+        where it is True count (e.g. False after a protective stop or during a
+        filter's start-up transient). A row with no True sample gives NaN.
+      axis: time axis (static), the last by default.
+
+    Returns:
+      Array of the broadcast shape without `axis` (a scalar for 1-D inputs).
+
+    Examples:
+      >>> round(float(force_mse([1.0, 2.0, 4.0], [1.0, 1.0, 1.0])), 4)
+      3.3333
+      >>> float(force_mse([1.0, 2.0, 4.0], [1.0, 1.0, 1.0], mask=[True, True, False]))
+      0.5
+    """
+    if mask is None:
+        _broadcast_shape(force_n=force_n, reference_n=reference_n)
+    else:
+        _broadcast_shape(force_n=force_n, reference_n=reference_n, mask=mask)
+    e2 = jnp.square(_float(reference_n) - _float(force_n))
+    if mask is None:
+        return jnp.mean(e2, axis=axis)
+    m = jnp.broadcast_to(jnp.asarray(mask, dtype=bool), e2.shape)
+    count = jnp.sum(m, axis=axis)
+    total = jnp.sum(jnp.where(m, e2, 0.0), axis=axis)
+    return jnp.where(count > 0, total / jnp.maximum(count, 1), jnp.nan)
+
+
+def _check_onsets(onsets, n_samples):
+    """Integer onsets, 1-D, non-empty; when concrete, strictly increasing inside [0, n_samples)."""
+    if _is_tracer(onsets):
+        if onsets.ndim != 1 or onsets.shape[0] < 1 or not jnp.issubdtype(onsets.dtype, jnp.integer):
+            raise UsageError(f"onsets must be a non-empty 1-D integer array (got {onsets.dtype} of shape {onsets.shape})")
+        return onsets.astype(jnp.int32)
+    arr = np.asarray(onsets)
+    if arr.ndim != 1 or arr.size < 1:
+        raise UsageError(f"onsets must be a non-empty 1-D array of sample indices (got shape {arr.shape})")
+    if not (np.issubdtype(arr.dtype, np.integer) or (np.issubdtype(arr.dtype, np.floating) and np.all(arr == np.round(arr)))):
+        raise UsageError(f"onsets must be integer sample indices (got {arr.tolist()})")
+    arr = arr.astype(np.int64)
+    if arr.min() < 0 or arr.max() >= n_samples:
+        raise UsageError(f"onsets must lie in [0, {n_samples}) (got min {arr.min()}, max {arr.max()})")
+    if np.any(np.diff(arr) <= 0):
+        raise UsageError(f"onsets must be strictly increasing (got {arr.tolist()})")
+    return jnp.asarray(arr, dtype=jnp.int32)
+
+
+def step_metrics(
+    force_n,
+    reference_n,
+    onsets,
+    threshold_n=STEADY_STATE_THRESHOLD_N,
+    *,
+    mode: str = "first_entry",
+) -> StepMetrics:
+    """Transition periods and steady-state MSE of a step response (the study's step metrics).
+
+    Each onset starts a segment that ends at the next onset (or at the end of
+    the trial); samples before the first onset are ignored. Within a segment,
+    with ``e = reference_n - force_n``, the transition ends at:
+
+    * ``mode="first_entry"`` (the study's definition): the first sample with
+      ``|e| < threshold_n``; 0 if the error is already in the band at the onset.
+    * ``mode="settle"``: the first sample after which ``|e|`` stays below
+      `threshold_n` to the end of the segment (settles and stays), i.e. one
+      past the last sample with ``|e| >= threshold_n``.
+
+    A step whose transition does not end inside its segment has
+    ``settled=False`` and a transition equal to the segment length. Steady
+    state is the rest of each segment, from the end of its transition to the
+    next onset; `steady_state_mse` pools those samples over all steps (in
+    ``"first_entry"`` mode they may include excursions out of the band).
+
+    Args:
+      force_n: measured force (N), shape ``(T,)``; ``jax.vmap`` for batches.
+      reference_n: reference force (N), shape ``(T,)``.
+      onsets: step onsets, integer sample indices, shape ``(n_steps,)``,
+        strictly increasing in ``[0, T)`` (checked when concrete); e.g.
+        `softforce.trajectories.study_step_onsets()`. May be traced (its length
+        is static).
+      threshold_n: steady-state band (N), > 0; 1 N in the study. May be traced.
+      mode: ``"first_entry"`` or ``"settle"`` (static).
+
+    Returns:
+      `StepMetrics`.
+
+    Examples:
+      >>> import numpy as np
+      >>> n = np.arange(40)
+      >>> ref = np.where(n >= 10, 5.0, 0.0)
+      >>> force = np.where(n >= 10, 5.0 * (1.0 - 0.5 ** (n - 10)), 0.0)  # e = 5 / 2^k
+      >>> m = step_metrics(force, ref, [10])
+      >>> int(m.transition_samples[0]), bool(m.settled[0]), int(m.steady_state_samples)
+      (3, True, 27)
+      >>> force[20] = 0.0  # a dip out of the band in steady state
+      >>> step_metrics(force, ref, [10], mode="settle").transition_samples.tolist()
+      [11]
+    """
+    if mode not in TRANSITION_MODES:
+        raise UsageError(f"mode must be one of {', '.join(map(repr, TRANSITION_MODES))} (got {mode!r})")
+    check_range("threshold_n", threshold_n, 0.0, None, low_inclusive=False)
+    f_shape, r_shape = _shape(force_n), _shape(reference_n)
+    if len(f_shape) != 1 or f_shape != r_shape:
+        raise UsageError(
+            f"force_n and reference_n must be 1-D of the same length (got shapes {f_shape} and "
+            f"{r_shape}); use jax.vmap for batches"
+        )
+    n_samples = f_shape[0]
+    starts = _check_onsets(onsets, n_samples)
+    e = _float(reference_n) - _float(force_n)
+    in_band = jnp.abs(e) < threshold_n
+
+    ends = jnp.concatenate([starts[1:], jnp.array([n_samples], dtype=jnp.int32)])
+    seg_len = ends - starts
+    k = jnp.arange(n_samples, dtype=jnp.int32)
+    in_seg = (k >= starts[:, None]) & (k < ends[:, None])  # (n_steps, T)
+
+    if mode == "first_entry":
+        hit = in_seg & in_band
+        settled = jnp.any(hit, axis=1)
+        first = jnp.argmax(hit, axis=1).astype(jnp.int32)
+        transition = jnp.where(settled, first - starts, seg_len)
+    else:
+        out = in_seg & ~in_band
+        last_out = jnp.max(jnp.where(out, k, starts[:, None] - 1), axis=1)
+        transition = last_out + 1 - starts
+        settled = transition < seg_len
+
+    steady = in_seg & (k >= (starts + transition)[:, None])
+    count = jnp.sum(steady)
+    total = jnp.sum(jnp.where(steady, jnp.square(e), 0.0))
+    mse = jnp.where(count > 0, total / jnp.maximum(count, 1), jnp.nan)
+    return StepMetrics(
+        transition_samples=transition,
+        settled=settled,
+        transition_mean=jnp.mean(transition.astype(e.dtype)),
+        steady_state_mse=mse,
+        steady_state_samples=count.astype(jnp.int32),
+    )
+
+
+def count_events(flags, *, axis: int = -1, count_initial: bool = True) -> jax.Array:
+    """Number of events in a boolean flag series: its rising edges (False -> True).
+
+    A run of consecutive True samples (e.g. one contact loss lasting many
+    samples) is one event.
+
+    Args:
+      flags: boolean (or 0/1) array, time along `axis`.
+      axis: time axis (static), the last by default.
+      count_initial: whether a flag already True at the first sample counts as
+        an event (as if it were False before the trial), True by default.
+
+    Returns:
+      int32 array of the input shape without `axis`.
+
+    Examples:
+      >>> int(count_events([False, True, True, False, True, False]))
+      2
+      >>> int(count_events([True, True, False, True])), int(count_events([True, True, False, True], count_initial=False))
+      (2, 1)
+    """
+    f = jnp.moveaxis(jnp.asarray(flags).astype(bool), axis, -1)
+    if f.shape[-1] == 0:
+        return jnp.zeros(f.shape[:-1], dtype=jnp.int32)
+    rising = jnp.sum(f[..., 1:] & ~f[..., :-1], axis=-1, dtype=jnp.int32)
+    if count_initial:
+        rising = rising + f[..., 0].astype(jnp.int32)
+    return rising
