@@ -1,0 +1,480 @@
+"""Force controllers: P, PI, P/PI with neural feedforward, the compliance controller, the RBF actor-critic.
+
+Every controller is a small static Python object with two pure, jittable methods,
+
+* ``init(params, key) -> state``
+* ``step(params, state, inp: ControlInput) -> (state, v_cmd_mps)``
+
+and its parameters are a pytree (a `flax.struct` dataclass), so a sweep is
+``jax.vmap`` over parameters or keys and a real 125 Hz loop calls ``step`` once a
+sample. ``v_cmd_mps`` is the commanded tool velocity along the tool axis (m/s,
+positive presses into the sponge); ``e = F_r - F`` (N).
+
+Examples:
+  >>> import jax
+  >>> ctrl = PIController()
+  >>> params = PIParams(kp_mps_per_n=1e-3, ki_mps_per_ns=2e-3)
+  >>> state = ctrl.init(params, jax.random.key(0))
+  >>> state, v = ctrl.step(params, state, ControlInput.of(force_n=1.0, force_ref_n=3.0))
+  >>> round(float(v), 6)  # 1e-3 * 2 + 2e-3 * 2 * 0.008
+  0.002032
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from .errors import UsageError, check_range
+
+__all__ = [
+    "ControlInput",
+    "Controller",
+    "PParams",
+    "PController",
+    "PIParams",
+    "PIController",
+    "FeedforwardParams",
+    "FeedforwardPIController",
+    "ComplianceParams",
+    "ComplianceController",
+    "ActorCriticParams",
+    "ActorCriticController",
+    "rbf_features",
+    "CONTROL_DT_S",
+]
+
+CONTROL_DT_S = 0.008
+
+
+@struct.dataclass
+class ControlInput:
+    """What a controller sees at one sample.
+
+    Attributes:
+      force_n: measured force (N), zeroed at trial start.
+      z_m: measured tool position (m), zeroed at trial start, positive into the sponge.
+      force_ref_n: reference force (N).
+      z_ref_m: reference position (m) (compliance controller).
+      z_ref_rate_mps: reference velocity (m/s) (compliance controller).
+      step: sample index within the trial.
+    """
+
+    force_n: jax.Array
+    z_m: jax.Array
+    force_ref_n: jax.Array
+    z_ref_m: jax.Array
+    z_ref_rate_mps: jax.Array
+    step: jax.Array
+
+    @classmethod
+    def of(cls, force_n=0.0, z_m=0.0, force_ref_n=0.0, z_ref_m=0.0, z_ref_rate_mps=0.0, step=0):
+        f = lambda x: jnp.asarray(x, dtype=float)  # noqa: E731
+        return cls(f(force_n), f(z_m), f(force_ref_n), f(z_ref_m), f(z_ref_rate_mps), jnp.asarray(step, jnp.int32))
+
+
+class Controller:
+    """Base: a static object with pure ``init`` and ``step``; subclasses are frozen dataclasses."""
+
+    name = "controller"
+    dt_s: float = CONTROL_DT_S
+
+    def init(self, params, key):
+        raise NotImplementedError
+
+    def step(self, params, state, inp: ControlInput):
+        raise NotImplementedError
+
+    def new_trial(self, params, state, key):
+        """State at the start of a new trial (default: a fresh `init`; the actor-critic keeps its weights)."""
+        return self.init(params, key)
+
+    def validate(self, params) -> None:
+        """Check parameters before jit (raises `UsageError`)."""
+
+    def default_params(self):
+        raise NotImplementedError
+
+
+# ---------------------------------------------------------------------------------------------
+# P and PI
+
+
+@struct.dataclass
+class PParams:
+    """P gain: V = kp e.
+
+    Attributes:
+      kp_mps_per_n: proportional gain (m/s per N), >= 0.
+    """
+
+    kp_mps_per_n: jax.Array = 1.0e-3
+
+
+@struct.dataclass
+class PIParams:
+    """PI gains: V = kp e + ki integral(e dt).
+
+    Attributes:
+      kp_mps_per_n: proportional gain (m/s per N), >= 0.
+      ki_mps_per_ns: integral gain (m/s per N s), >= 0.
+    """
+
+    kp_mps_per_n: jax.Array = 1.0e-3
+    ki_mps_per_ns: jax.Array = 1.0e-3
+
+
+@struct.dataclass
+class IntegralState:
+    integral_ns: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class PController(Controller):
+    """P force controller, V = kp (F_r - F)."""
+
+    name = "P"
+
+    def default_params(self):
+        return PParams()
+
+    def init(self, params, key):
+        return IntegralState(integral_ns=jnp.zeros(()))
+
+    def step(self, params, state, inp):
+        e = inp.force_ref_n - inp.force_n
+        return state, params.kp_mps_per_n * e
+
+    def validate(self, params):
+        check_range("PParams.kp_mps_per_n", params.kp_mps_per_n, 0.0, 1.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class PIController(Controller):
+    """PI force controller, V = kp e + ki integral(e dt), integral by the rectangle rule."""
+
+    name = "PI"
+
+    def default_params(self):
+        return PIParams()
+
+    def init(self, params, key):
+        return IntegralState(integral_ns=jnp.zeros(()))
+
+    def step(self, params, state, inp):
+        e = inp.force_ref_n - inp.force_n
+        integral = state.integral_ns + e * self.dt_s
+        return IntegralState(integral), params.kp_mps_per_n * e + params.ki_mps_per_ns * integral
+
+    def validate(self, params):
+        check_range("PIParams.kp_mps_per_n", params.kp_mps_per_n, 0.0, 1.0)
+        check_range("PIParams.ki_mps_per_ns", params.ki_mps_per_ns, 0.0, 10.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Feedforward
+
+
+@struct.dataclass
+class FeedforwardParams:
+    """P/PI with the neural sponge model's velocity as feedforward.
+
+    V = ff_scale * v_NN(F_r, p_(t-1), p_t) + kp e + ki integral(e dt), with the
+    positions through the online causal Butterworth filter; the feedforward is
+    off during the filter's warm-up (the first `warmup_samples` samples).
+
+    Attributes:
+      kp_mps_per_n, ki_mps_per_ns: feedback gains (ki = 0 gives P+FF).
+      ff_scale: feedforward weight (1 in the study).
+      neural: the neural model's pytree (`softforce.model.NeuralParams`).
+      filter: online low-pass coefficients (`softforce.signal` coefficients pytree).
+      warmup_samples: samples before the feedforward switches on.
+    """
+
+    kp_mps_per_n: jax.Array
+    ki_mps_per_ns: jax.Array
+    neural: object
+    filter: object
+    ff_scale: jax.Array = 1.0
+    warmup_samples: jax.Array = 300
+
+
+@struct.dataclass
+class FeedforwardState:
+    integral_ns: jax.Array
+    filter_state: object
+    z_filt_prev_m: jax.Array
+    v_ff_mps: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class FeedforwardPIController(Controller):
+    """PI (or P, with ki = 0) plus the neural feedforward velocity."""
+
+    name = "PI+FF"
+
+    def init(self, params, key):
+        from . import signal
+
+        return FeedforwardState(
+            integral_ns=jnp.zeros(()),
+            filter_state=signal.lowpass_init(params.filter, 0.0),
+            z_filt_prev_m=jnp.zeros(()),
+            v_ff_mps=jnp.zeros(()),
+        )
+
+    def step(self, params, state, inp):
+        from . import model, signal
+
+        e = inp.force_ref_n - inp.force_n
+        integral = state.integral_ns + e * self.dt_s
+        fstate, z_filt = signal.lowpass_step(params.filter, state.filter_state, inp.z_m)
+        x = jnp.stack([inp.force_ref_n, state.z_filt_prev_m, z_filt])
+        v_ff = model.apply(params.neural, x)
+        on = (inp.step >= params.warmup_samples).astype(v_ff.dtype)
+        v = params.ff_scale * on * v_ff + params.kp_mps_per_n * e + params.ki_mps_per_ns * integral
+        return FeedforwardState(integral, fstate, z_filt, v_ff), v
+
+    def validate(self, params):
+        check_range("FeedforwardParams.kp_mps_per_n", params.kp_mps_per_n, 0.0, 1.0)
+        check_range("FeedforwardParams.ki_mps_per_ns", params.ki_mps_per_ns, 0.0, 10.0)
+        check_range("FeedforwardParams.ff_scale", params.ff_scale, 0.0, 10.0)
+        check_range("FeedforwardParams.warmup_samples", params.warmup_samples, 0, None)
+
+
+# ---------------------------------------------------------------------------------------------
+# Compliance (data collection)
+
+
+@struct.dataclass
+class ComplianceParams:
+    """Compliance controller of the data collection: V = p_r' - a F + kp (p_r - p).
+
+    Attributes:
+      a_mps_per_n: force admittance (m/s per N), >= 0.
+      kp_per_s: position gain (1/s), >= 0.
+    """
+
+    a_mps_per_n: jax.Array = 2.0e-4
+    kp_per_s: jax.Array = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ComplianceController(Controller):
+    """Tracks a position reference while yielding to force, to keep contact without large forces."""
+
+    name = "compliance"
+
+    def default_params(self):
+        return ComplianceParams()
+
+    def init(self, params, key):
+        return IntegralState(integral_ns=jnp.zeros(()))
+
+    def step(self, params, state, inp):
+        v = inp.z_ref_rate_mps - params.a_mps_per_n * inp.force_n + params.kp_per_s * (inp.z_ref_m - inp.z_m)
+        return state, v
+
+    def validate(self, params):
+        check_range("ComplianceParams.a_mps_per_n", params.a_mps_per_n, 0.0, 1.0)
+        check_range("ComplianceParams.kp_per_s", params.kp_per_s, 0.0, 1000.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# RBF actor-critic
+
+
+def rbf_centres(n: int = 41, error_range_n=(-2.0, 2.0), integral_range_ns=(-1.0, 1.0)):
+    """Centres spread linearly: `n` over the error range (N) and `n` over its integral (N s)."""
+    return np.linspace(*error_range_n, n), np.linspace(*integral_range_ns, n)
+
+
+def rbf_features(x, centres_e, centres_i, width_e, width_i, kind: str = "separable"):
+    """Gaussian RBF features phi(x) = exp(-1/2 (x - c)^T B^-1 (x - c)) of x = [e, int e].
+
+    Args:
+      x: state [e (N), integral of e (N s)], shape (2,).
+      centres_e, centres_i: centres along each axis, shape (n,).
+      width_e, width_i: standard deviations (B = diag(width_e^2, width_i^2)).
+      kind: ``"separable"`` (2n features: one 1-D RBF per axis, concatenated) or
+        ``"product"`` (n^2 features on the product grid).
+
+    Returns:
+      Features, shape (2n,) or (n^2,).
+    """
+    ge = jnp.exp(-0.5 * ((x[0] - centres_e) / width_e) ** 2)
+    gi = jnp.exp(-0.5 * ((x[1] - centres_i) / width_i) ** 2)
+    if kind == "separable":
+        return jnp.concatenate([ge, gi])
+    if kind == "product":
+        return (ge[:, None] * gi[None, :]).reshape(-1)
+    raise UsageError(f"unknown RBF feature kind {kind!r}; allowed: 'separable', 'product'")
+
+
+@struct.dataclass
+class ActorCriticParams:
+    """Hyperparameters (and initial weights) of the RBF actor-critic.
+
+    Reward r = Q11 e^2 + Q22 (int e)^2 + R u^2 with Q11, Q22, R <= 0 (the study's
+    convention: it maximised negative weights). Exploration du ~ N(0, var), the
+    variance decaying from `explore_var_init` to `explore_var` and the learning
+    rates from `lr_boost` times their value to it, with time constant
+    `decay_samples` (samples counted over all trials, so training episodes carry over).
+
+    Attributes:
+      actor_lr, critic_lr: learning rates alpha_a, alpha_c.
+      gamma: discount; lam: eligibility-trace decay lambda.
+      q11, q22, r: reward weights (<= 0).
+      explore_var: final exploration variance ((m/s)^2); explore_var_init: initial.
+      lr_boost: initial learning-rate multiplier (>= 1).
+      decay_samples: decay time constant of exploration and learning rates (samples).
+      learn: 1.0 keeps learning (online), 0.0 freezes the weights.
+      actor_w, critic_w: initial weights psi and theta (m/s and reward units per feature).
+    """
+
+    actor_lr: jax.Array = 1e-4
+    critic_lr: jax.Array = 1e-4
+    gamma: jax.Array = 0.99
+    lam: jax.Array = 0.9
+    q11: jax.Array = -1e7
+    q22: jax.Array = -1e7
+    r: jax.Array = 0.0
+    explore_var: jax.Array = 5e-7
+    explore_var_init: jax.Array = 5e-5
+    lr_boost: jax.Array = 1.0
+    decay_samples: jax.Array = 3300.0
+    learn: jax.Array = 1.0
+    actor_w: jax.Array | None = None
+    critic_w: jax.Array | None = None
+
+
+@struct.dataclass
+class ActorCriticState:
+    actor_w: jax.Array
+    critic_w: jax.Array
+    trace: jax.Array
+    integral_ns: jax.Array
+    prev_x: jax.Array
+    prev_du: jax.Array
+    prev_u: jax.Array
+    has_prev: jax.Array
+    samples: jax.Array
+    key: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class ActorCriticController(Controller):
+    """The study's model-free RBF actor-critic with an accumulating eligibility trace.
+
+    Per sample, with x = [e, int e] measured now and the previous (x_, u_, du_):
+    r = rho(x_, u_); delta = r + gamma V(x) - V(x_); z = lam gamma z + phi(x_);
+    theta += alpha_c delta z; psi += alpha_a delta du_ phi(x_); then
+    u = psi^T phi(x) + du with du ~ N(0, var). Learning continues while evaluated.
+
+    Attributes:
+      n_centres: RBF centres per axis (41 in the study).
+      error_range_n, integral_range_ns: spans of the centres.
+      features: ``"separable"`` (default) or ``"product"``.
+      max_speed_mps: clamp on the actor's output (the study's |v| < 0.05 m/s).
+    """
+
+    n_centres: int = 41
+    error_range_n: tuple = (-2.0, 2.0)
+    integral_range_ns: tuple = (-1.0, 1.0)
+    features: str = "separable"
+    max_speed_mps: float = 0.05
+
+    name = "AC"
+
+    @property
+    def n_features(self) -> int:
+        return 2 * self.n_centres if self.features == "separable" else self.n_centres**2
+
+    def default_params(self):
+        return ActorCriticParams()
+
+    def phi(self, x):
+        ce, ci = rbf_centres(self.n_centres, self.error_range_n, self.integral_range_ns)
+        we = (self.error_range_n[1] - self.error_range_n[0]) / (self.n_centres - 1)
+        wi = (self.integral_range_ns[1] - self.integral_range_ns[0]) / (self.n_centres - 1)
+        return rbf_features(x, jnp.asarray(ce), jnp.asarray(ci), we, wi, self.features)
+
+    def init(self, params, key):
+        n = self.n_features
+        aw = jnp.zeros(n) if params.actor_w is None else jnp.broadcast_to(jnp.asarray(params.actor_w, float), (n,))
+        cw = jnp.zeros(n) if params.critic_w is None else jnp.broadcast_to(jnp.asarray(params.critic_w, float), (n,))
+        return ActorCriticState(
+            actor_w=aw,
+            critic_w=cw,
+            trace=jnp.zeros(n),
+            integral_ns=jnp.zeros(()),
+            prev_x=jnp.zeros(2),
+            prev_du=jnp.zeros(()),
+            prev_u=jnp.zeros(()),
+            has_prev=jnp.zeros((), bool),
+            samples=jnp.zeros((), jnp.int32),
+            key=key,
+        )
+
+    def new_trial(self, params, state: ActorCriticState, key) -> ActorCriticState:
+        """Keep the learnt weights and schedules, reset the integral and the trace for a new trial."""
+        return state.replace(
+            key=key,
+            trace=jnp.zeros_like(state.trace),
+            integral_ns=jnp.zeros(()),
+            has_prev=jnp.zeros((), bool),
+        )
+
+    def reward(self, params, x, u):
+        return params.q11 * x[0] ** 2 + params.q22 * x[1] ** 2 + params.r * u**2
+
+    def step(self, params, state, inp):
+        e = inp.force_ref_n - inp.force_n
+        integral = state.integral_ns + e * self.dt_s
+        x = jnp.stack([e, integral])
+        decay = jnp.exp(-state.samples.astype(float) / params.decay_samples)
+        lr_mult = params.learn * (1.0 + (params.lr_boost - 1.0) * decay)
+
+        phi_prev = self.phi(state.prev_x)
+        r = self.reward(params, state.prev_x, state.prev_u)
+        delta = r + params.gamma * (state.critic_w @ self.phi(x)) - state.critic_w @ phi_prev
+        delta = jnp.where(state.has_prev, delta, 0.0)
+        trace = jnp.where(state.has_prev, params.lam * params.gamma * state.trace + phi_prev, state.trace)
+        critic_w = state.critic_w + lr_mult * params.critic_lr * delta * trace
+        actor_w = state.actor_w + lr_mult * params.actor_lr * delta * state.prev_du * phi_prev
+
+        key, k = jax.random.split(state.key)
+        var = params.explore_var + (params.explore_var_init - params.explore_var) * decay
+        du = jnp.sqrt(var) * jax.random.normal(k) * jnp.minimum(params.learn, 1.0)
+        u = jnp.clip(actor_w @ self.phi(x) + du, -self.max_speed_mps, self.max_speed_mps)
+        du = u - actor_w @ self.phi(x)  # the exploration actually applied after the clamp
+        new = ActorCriticState(
+            actor_w=actor_w,
+            critic_w=critic_w,
+            trace=trace,
+            integral_ns=integral,
+            prev_x=x,
+            prev_du=du,
+            prev_u=u,
+            has_prev=jnp.ones((), bool),
+            samples=state.samples + 1,
+            key=key,
+        )
+        return new, u
+
+    def validate(self, params):
+        for name in ["actor_lr", "critic_lr"]:
+            check_range(f"ActorCriticParams.{name}", getattr(params, name), 0.0, 1.0)
+        check_range("ActorCriticParams.gamma", params.gamma, 0.0, 1.0)
+        check_range("ActorCriticParams.lam", params.lam, 0.0, 1.0)
+        for name in ["q11", "q22", "r"]:
+            check_range(f"ActorCriticParams.{name} (reward weights are <= 0)", getattr(params, name), None, 0.0)
+        check_range("ActorCriticParams.explore_var", params.explore_var, 0.0, 1.0)
+        check_range("ActorCriticParams.explore_var_init", params.explore_var_init, 0.0, 1.0)
+        check_range("ActorCriticParams.lr_boost", params.lr_boost, 1.0, None)
+        check_range("ActorCriticParams.decay_samples", params.decay_samples, 0.0, None, low_inclusive=False)
+        check_range("ActorCriticParams.learn", params.learn, 0.0, 1.0)

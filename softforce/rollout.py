@@ -1,0 +1,237 @@
+"""The closed loop: a controller driving a plant along a reference, with the arm's safety limits.
+
+`rollout` is pure and jittable; vmap it over gains, references, sponge parameters
+and keys. Trials can run back to back on the same sponge (`rollout_trials`), so
+its memory carries over as on the real cell.
+
+Examples:
+  >>> import jax
+  >>> from softforce.plants import AxisPlant
+  >>> from softforce.control import PIController, PIParams
+  >>> from softforce import trajectories
+  >>> plant, ctrl = AxisPlant(), PIController()
+  >>> ref = trajectories.study_force_reference("sinusoid", "old")
+  >>> out = jax.jit(lambda k: rollout(plant, plant.default_params(), ctrl, PIParams(5e-4, 5e-3), k,
+  ...                                  force_ref=ref))(jax.random.key(0))
+  >>> out.trace.force_n.shape
+  (3300,)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from .control import ControlInput, Controller
+from .plants.base import STATUS_PROTECTIVE_STOP, Plant, PlantParams
+
+__all__ = ["SafetyLimits", "Trace", "RolloutResult", "rollout", "rollout_trials"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyLimits:
+    """Limits enforced as on the real arm.
+
+    Attributes:
+      max_speed_mps: commanded tool speed is clamped to +-this (m/s).
+      max_force_n: a measured force beyond +-this (N, relative to the trial-start zero)
+        is a protective stop: the arm halts (zero velocity) for the rest of the trial
+        and the trial is flagged.
+    """
+
+    max_speed_mps: float = 0.05
+    max_force_n: float = 40.0
+
+
+@struct.dataclass
+class Trace:
+    """Signals of a rollout, one entry per control sample (index t: what the controller saw at t).
+
+    Attributes:
+      force_n: measured force (N); force_ref_n: reference force (N).
+      z_m: measured position (m); z_ref_m: reference position (m).
+      v_cmd_mps: commanded velocity after the clamp (m/s).
+      force_true_n, depth_m, surface_m: ground truth of the simulator.
+      contact: tool touching the sponge; stopped: protective stop active.
+      status: plant health bit field (sticky).
+    """
+
+    force_n: jax.Array
+    force_ref_n: jax.Array
+    z_m: jax.Array
+    z_ref_m: jax.Array
+    v_cmd_mps: jax.Array
+    force_true_n: jax.Array
+    depth_m: jax.Array
+    surface_m: jax.Array
+    contact: jax.Array
+    stopped: jax.Array
+    status: jax.Array
+
+
+@struct.dataclass
+class RolloutResult:
+    """Result of `rollout`.
+
+    Attributes:
+      trace: the `Trace`.
+      plant_state, ctrl_state: final states (continue a trial, or start the next on the same sponge).
+      status: plant health bits | STATUS_PROTECTIVE_STOP if the force limit tripped.
+      first_bad_step: first sample of a health flag (-1: none).
+      stop_step: sample of the protective stop (-1: none).
+    """
+
+    trace: Trace
+    plant_state: object
+    ctrl_state: object
+    status: jax.Array
+    first_bad_step: jax.Array
+    stop_step: jax.Array
+
+
+def _ref_arrays(ref, n):
+    if ref is None:
+        z = jnp.zeros(n)
+        return z, z
+    return jnp.asarray(ref.value, float), jnp.asarray(ref.rate, float)
+
+
+def rollout(
+    plant: Plant,
+    plant_params: PlantParams,
+    controller: Controller,
+    ctrl_params,
+    key,
+    *,
+    force_ref=None,
+    position_ref=None,
+    n_steps: int | None = None,
+    safety: SafetyLimits = SafetyLimits(),
+    plant_state=None,
+    ctrl_state=None,
+) -> RolloutResult:
+    """Run one trial of the closed loop.
+
+    Args:
+      plant: `AxisPlant` or `MJXPlant`.
+      plant_params: `PlantParams` (a pytree; vmap it for domain randomisation).
+      controller: a `softforce.control` controller; ctrl_params its parameter pytree.
+      key: PRNG key (plant sensors and controller exploration).
+      force_ref: force reference (`trajectories.Reference`, N and N/s), or None.
+      position_ref: position reference (m and m/s), or None (compliance controller).
+      n_steps: samples (default: the reference's length).
+      safety: `SafetyLimits` (static).
+      plant_state, ctrl_state: continue from these instead of a fresh reset/init.
+
+    Returns:
+      `RolloutResult`.
+    """
+    refs = [r for r in (force_ref, position_ref) if r is not None]
+    if n_steps is None:
+        if not refs:
+            raise ValueError("rollout needs n_steps or a reference")
+        n_steps = int(jnp.shape(refs[0].value)[-1])
+    f_ref, _ = _ref_arrays(force_ref, n_steps)
+    z_ref, z_ref_rate = _ref_arrays(position_ref, n_steps)
+    k_plant, k_ctrl = jax.random.split(key)
+    if plant_state is None:
+        plant_state = plant.reset(plant_params, k_plant)
+    if ctrl_state is None:
+        ctrl_state = controller.init(ctrl_params, k_ctrl)
+
+    def body(carry, xs):
+        pstate, cstate, force_n, z_m, stopped, stop_step = carry
+        fr, zr, zrr = xs
+        t = pstate.step
+        inp = ControlInput(force_n=force_n, z_m=z_m, force_ref_n=fr, z_ref_m=zr, z_ref_rate_mps=zrr, step=t)
+        cstate, v = controller.step(ctrl_params, cstate, inp)
+        v = jnp.clip(v, -safety.max_speed_mps, safety.max_speed_mps)
+        v = jnp.where(stopped, 0.0, v)
+        pstate, obs = plant.step(plant_params, pstate, v)
+        trip = (~stopped) & (jnp.abs(obs.force_n) > safety.max_force_n)
+        stop_step = jnp.where(trip, t, stop_step)
+        rec = Trace(
+            force_n=force_n,
+            force_ref_n=fr,
+            z_m=z_m,
+            z_ref_m=zr,
+            v_cmd_mps=v,
+            force_true_n=obs.force_true_n,
+            depth_m=obs.depth_m,
+            surface_m=obs.surface_m,
+            contact=obs.contact,
+            stopped=stopped,
+            status=obs.status,
+        )
+        return (pstate, cstate, obs.force_n, obs.z_m, stopped | trip, stop_step), rec
+
+    zero = jnp.zeros(())
+    init = (plant_state, ctrl_state, zero, zero, jnp.zeros((), bool), jnp.full((), -1, jnp.int32))
+    (pstate, cstate, _, _, stopped, stop_step), trace = jax.lax.scan(body, init, (f_ref, z_ref, z_ref_rate))
+    status = pstate.status | jnp.where(stopped, STATUS_PROTECTIVE_STOP, 0).astype(jnp.int32)
+    return RolloutResult(
+        trace=trace,
+        plant_state=pstate,
+        ctrl_state=cstate,
+        status=status,
+        first_bad_step=pstate.first_bad_step,
+        stop_step=stop_step,
+    )
+
+
+def rollout_trials(
+    plant: Plant,
+    plant_params: PlantParams,
+    controller: Controller,
+    ctrl_params,
+    key,
+    *,
+    force_refs=None,
+    position_refs=None,
+    safety: SafetyLimits = SafetyLimits(),
+) -> RolloutResult:
+    """Several trials back to back on the same sponge and the same controller.
+
+    Between trials the sensors are re-zeroed and the controller starts a new trial
+    (`Controller.new_trial`: the actor-critic keeps its learnt weights); the sponge's
+    memory and the arm's pose carry over.
+
+    Args:
+      force_refs / position_refs: references with a leading trial axis, value shape (n_trials, T).
+
+    Returns:
+      `RolloutResult` whose trace has shape (n_trials, T); states are the last trial's.
+    """
+    refs = force_refs if force_refs is not None else position_refs
+    n_trials = int(jnp.shape(refs.value)[0])
+    keys = jax.random.split(key, n_trials + 1)
+    k_plant, k_ctrl = jax.random.split(keys[0])
+    pstate = plant.reset(plant_params, k_plant)
+    cstate = controller.init(ctrl_params, k_ctrl)
+
+    def one(carry, xs):
+        pstate, cstate, first = carry
+        k, fref, pref = xs
+        kp, kc, kr = jax.random.split(k, 3)
+        pstate = jax.lax.cond(first, lambda s: s, lambda s: plant.rezero(plant_params, s, kp), pstate)
+        cstate = jax.lax.cond(first, lambda s: s, lambda s: controller.new_trial(ctrl_params, s, kc), cstate)
+        out = rollout(
+            plant, plant_params, controller, ctrl_params, kr,
+            force_ref=fref, position_ref=pref, safety=safety, plant_state=pstate, ctrl_state=cstate,
+        )
+        return (out.plant_state, out.ctrl_state, jnp.zeros((), bool)), (out.trace, out.status, out.stop_step)
+
+    (pstate, cstate, _), (trace, status, stop_step) = jax.lax.scan(
+        one, (pstate, cstate, jnp.ones((), bool)), (keys[1:], force_refs, position_refs)
+    )
+    return RolloutResult(
+        trace=trace,
+        plant_state=pstate,
+        ctrl_state=cstate,
+        status=status,
+        first_bad_step=pstate.first_bad_step,
+        stop_step=stop_step,
+    )
