@@ -128,12 +128,15 @@ def _check_onsets(onsets, n_samples):
     """Integer onsets, 1-D, non-empty; when concrete, strictly increasing inside [0, n_samples)."""
     if _is_tracer(onsets):
         if onsets.ndim != 1 or onsets.shape[0] < 1 or not jnp.issubdtype(onsets.dtype, jnp.integer):
-            raise UsageError(f"onsets must be a non-empty 1-D integer array (got {onsets.dtype} of shape {onsets.shape})")
+            raise UsageError(
+                f"onsets must be a non-empty 1-D integer array (got {onsets.dtype} of shape {onsets.shape})"
+            )
         return onsets.astype(jnp.int32)
     arr = np.asarray(onsets)
     if arr.ndim != 1 or arr.size < 1:
         raise UsageError(f"onsets must be a non-empty 1-D array of sample indices (got shape {arr.shape})")
-    if not (np.issubdtype(arr.dtype, np.integer) or (np.issubdtype(arr.dtype, np.floating) and np.all(arr == np.round(arr)))):
+    whole = np.issubdtype(arr.dtype, np.floating) and np.all(arr == np.round(arr))
+    if not (np.issubdtype(arr.dtype, np.integer) or whole):
         raise UsageError(f"onsets must be integer sample indices (got {arr.tolist()})")
     arr = arr.astype(np.int64)
     if arr.min() < 0 or arr.max() >= n_samples:
@@ -255,7 +258,8 @@ def count_events(flags, *, axis: int = -1, count_initial: bool = True) -> jax.Ar
     Examples:
       >>> int(count_events([False, True, True, False, True, False]))
       2
-      >>> int(count_events([True, True, False, True])), int(count_events([True, True, False, True], count_initial=False))
+      >>> flags = [True, True, False, True]
+      >>> int(count_events(flags)), int(count_events(flags, count_initial=False))
       (2, 1)
     """
     f = jnp.moveaxis(jnp.asarray(flags).astype(bool), axis, -1)

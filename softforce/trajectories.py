@@ -33,7 +33,6 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
-import math
 import operator
 
 import jax
@@ -315,7 +314,9 @@ def square_step_onsets(frequency_hz: float, n_samples: int = EPISODE_SAMPLES, dt
     """
     n = _check_n_samples(n_samples)
     if _is_tracer(frequency_hz) or _is_tracer(dt_s):
-        raise UsageError("square_step_onsets needs static Python numbers for frequency_hz and dt_s (got a traced value)")
+        raise UsageError(
+            "square_step_onsets needs static Python numbers for frequency_hz and dt_s (got a traced value)"
+        )
     _check_dt(dt_s)
     _check_frequency("frequency_hz", frequency_hz, dt_s)
     # Same arithmetic as `square_step` (in JAX's default float) so the indices agree.
@@ -581,7 +582,9 @@ def random_steps(
     n = _check_n_samples(n_samples)
     h_lo, h_hi = _check_pair("hold_range_s", hold_range_s, 0.0, None, low_inclusive=False)
     if any(map(_is_tracer, (dt_s, h_lo, h_hi, rise_time_s))):
-        raise UsageError("random_steps needs static Python numbers for dt_s, hold_range_s and rise_time_s (got a traced value)")
+        raise UsageError(
+            "random_steps needs static Python numbers for dt_s, hold_range_s and rise_time_s (got a traced value)"
+        )
     _check_dt(dt_s)
     l_lo, l_hi = _check_pair("level_range", level_range)
     check_range("rise_time_s", rise_time_s, 0.0, float(h_lo))
