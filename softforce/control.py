@@ -398,6 +398,12 @@ class ActorCriticController(Controller):
         return ActorCriticParams()
 
     def phi(self, x):
+        """Features of x, saturated at the edges of the centre ranges.
+
+        Saturating keeps states beyond the centres from looking like V = 0, which
+        with negative rewards would be the best value of all and lure the actor out.
+        """
+        x = jnp.stack([jnp.clip(x[0], *self.error_range_n), jnp.clip(x[1], *self.integral_range_ns)])
         ce, ci = rbf_centres(self.n_centres, self.error_range_n, self.integral_range_ns)
         we = (self.error_range_n[1] - self.error_range_n[0]) / (self.n_centres - 1)
         wi = (self.integral_range_ns[1] - self.integral_range_ns[0]) / (self.n_centres - 1)

@@ -1,0 +1,212 @@
+"""Data collection, the study's object identification step: the compliance controller on position references.
+
+`collect(config)` runs ``config.n_trials`` rollouts of the compliance controller
+``V = p_r' - a F + kp (p_r - p)`` in batched, jitted chunks (a progress bar per
+chunk), over a mix of the study's position references and random families
+(sinusoids over frequencies and amplitudes, multi-sines, random steps), with
+per-trial sponge variation and seeds. `softforce collect --out DIR` writes
+``DIR/logs.csv`` (columns t, z, fz, vz_cmd, trial, contact_lost) with its JSON
+sidecar and a manifest.
+
+Examples:
+  >>> cfg = CollectConfig(n_trials=2, n_samples=400)
+  >>> logs = collect(cfg)
+  >>> logs["z"].shape
+  (2, 400)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import trajectories as tr
+from ._io import OutputLock, write_manifest
+from .config import to_dict
+from .control import ComplianceController, ComplianceParams
+from .errors import UsageError, check_range
+from .plants import make_plant
+from .rollout import rollout
+
+__all__ = ["CollectConfig", "collect", "write_collected", "add_arguments", "main"]
+
+FAMILIES = ("study_sinusoid", "study_step", "sinusoid", "multisine", "steps")
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectConfig:
+    """Data collection settings (defaults: about 80,000 samples, the study's scale).
+
+    Attributes:
+      n_trials: number of trials (rollouts).
+      n_samples: samples per trial (3300 in the study).
+      seed: PRNG seed.
+      plant: ``"axis"`` or ``"mjx"``.
+      a_mps_per_n: compliance admittance a (m/s per N).
+      kp_per_s: compliance position gain (1/s).
+      stiffness_spread: per-trial sponge stiffness variation, relative (0: the nominal sponge).
+      amplitude_range_m: amplitudes of the random position references (m).
+      frequency_range_hz: frequencies of the random references (Hz).
+      chunk_trials: trials per jitted chunk.
+    """
+
+    n_trials: int = 24
+    n_samples: int = tr.EPISODE_SAMPLES
+    seed: int = 0
+    plant: str = "axis"
+    a_mps_per_n: float = 2.0e-4
+    kp_per_s: float = 1.0
+    stiffness_spread: float = 0.0
+    amplitude_range_m: tuple[float, float] = (0.001, 0.005)
+    frequency_range_hz: tuple[float, float] = (0.03, 0.5)
+    chunk_trials: int = 32
+
+    def __post_init__(self):
+        check_range("CollectConfig.n_trials", self.n_trials, 1, 100000)
+        check_range("CollectConfig.n_samples", self.n_samples, 100, 10**6)
+        check_range("CollectConfig.a_mps_per_n", self.a_mps_per_n, 0.0, 1.0)
+        check_range("CollectConfig.kp_per_s", self.kp_per_s, 0.0, 1000.0)
+        check_range("CollectConfig.stiffness_spread", self.stiffness_spread, 0.0, 0.9)
+        check_range("CollectConfig.chunk_trials", self.chunk_trials, 1, 1 << 20)
+        if self.plant not in ("axis", "mjx"):
+            raise UsageError(f"CollectConfig.plant must be 'axis' or 'mjx' (got {self.plant!r})")
+
+
+def _reference(family: int, key, cfg: CollectConfig) -> tr.Reference:
+    n = cfg.n_samples
+    if family == 0:
+        return tr.study_position_reference("sinusoid", n_samples=n)
+    if family == 1:
+        return tr.study_position_reference("step", n_samples=n)
+    if family == 2:
+        return tr.random_sinusoid(key, amplitude_range=cfg.amplitude_range_m, frequency_range_hz=cfg.frequency_range_hz, n_samples=n)
+    if family == 3:
+        return tr.multisine(key, 4, amplitude=cfg.amplitude_range_m[1], frequency_range_hz=cfg.frequency_range_hz, n_samples=n)
+    return tr.random_steps(key, level_range=(0.0, cfg.amplitude_range_m[1]), n_samples=n)
+
+
+def _references(cfg: CollectConfig, key) -> tuple[tr.Reference, np.ndarray]:
+    keys = jax.random.split(key, cfg.n_trials)
+    fams = np.arange(cfg.n_trials) % len(FAMILIES)
+    refs = [_reference(int(f), k, cfg) for f, k in zip(fams, keys)]
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *refs), fams
+
+
+def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False) -> dict:
+    """Run the data collection; returns numpy arrays of shape (n_trials, n_samples).
+
+    Returns:
+      dict with ``t`` (s), ``z`` (m), ``fz`` (N), ``vz_cmd`` (m/s), ``contact_lost`` (bool),
+      ``z_ref`` (m), ``family`` (index into `FAMILIES`), ``stiffness_scale``, ``status``.
+    """
+    plant = make_plant(cfg.plant)
+    base = plant.default_params()
+    plant.validate(base)
+    key = jax.random.key(cfg.seed)
+    k_ref, k_sponge, k_run = jax.random.split(key, 3)
+    refs, fams = _references(cfg, k_ref)
+    scale = 1.0 + cfg.stiffness_spread * jax.random.uniform(k_sponge, (cfg.n_trials,), minval=-1.0, maxval=1.0)
+    keys = jax.random.split(k_run, cfg.n_trials)
+    ctrl = ComplianceController()
+    cparams = ComplianceParams(cfg.a_mps_per_n, cfg.kp_per_s)
+
+    def one(ref, s, k):
+        c = base.contact
+        params = base.replace(contact=c.replace(k_eq_n_per_m=c.k_eq_n_per_m * s, k_branch_n_per_m=c.k_branch_n_per_m * s))
+        out = rollout(plant, params, ctrl, cparams, k, position_ref=ref)
+        return out.trace, out.status
+
+    run = jax.jit(jax.vmap(one))
+    chunks = []
+    starts = range(0, cfg.n_trials, cfg.chunk_trials)
+    if progress:
+        from tqdm import tqdm
+
+        starts = tqdm(list(starts), desc="collect", unit="chunk")
+    for i in starts:
+        j = min(i + cfg.chunk_trials, cfg.n_trials)
+        sl = jax.tree_util.tree_map(lambda x: x[i:j], (refs, scale, keys))
+        chunks.append(jax.device_get(run(*sl)))
+    trace = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *[c[0] for c in chunks])
+    status = np.concatenate([c[1] for c in chunks])
+    t = np.arange(cfg.n_samples) * plant.dt_s
+    return {
+        "t": np.broadcast_to(t, trace.z_m.shape).copy(),
+        "z": np.asarray(trace.z_m, float),
+        "fz": np.asarray(trace.force_n, float),
+        "vz_cmd": np.asarray(trace.v_cmd_mps, float),
+        "contact_lost": ~np.asarray(trace.contact),
+        "z_ref": np.asarray(trace.z_ref_m, float),
+        "family": fams,
+        "stiffness_scale": np.asarray(scale),
+        "status": status,
+    }
+
+
+def write_collected(out_dir, logs: dict, cfg: CollectConfig) -> Path:
+    """Write ``logs.csv`` (one file, a ``trial`` column) and its JSON sidecar; returns the CSV path."""
+    from . import __version__
+    from .data import write_log
+
+    n_trials, n = logs["z"].shape
+    path = Path(out_dir) / "logs.csv"
+    meta = {
+        "sample_rate_hz": 125.0,
+        "source": f"softforce collect ({cfg.plant} plant)",
+        "plant": cfg.plant,
+        "sponge": to_dict_params(make_plant(cfg.plant).default_params().contact),
+        "stiffness_scale": logs["stiffness_scale"].tolist(),
+        "families": [FAMILIES[int(f)] for f in logs["family"]],
+        "status": logs["status"].tolist(),
+        "seed": cfg.seed,
+        "config": to_dict(cfg),
+        "softforce_version": __version__,
+    }
+    write_log(
+        path,
+        t=logs["t"].reshape(-1),
+        z=logs["z"].reshape(-1),
+        fz=logs["fz"].reshape(-1),
+        vz_cmd=logs["vz_cmd"].reshape(-1),
+        trial=np.repeat(np.arange(n_trials), n),
+        contact_lost=logs["contact_lost"].reshape(-1).astype(int),
+        meta=meta,
+    )
+    return path
+
+
+def to_dict_params(tree) -> dict:
+    """A JSON-ready dict of a parameter pytree (flax.struct dataclass)."""
+    out = {}
+    for f in dataclasses.fields(tree):
+        v = getattr(tree, f.name)
+        out[f.name] = to_dict_params(v) if dataclasses.is_dataclass(v) else np.asarray(v).tolist()
+    return out
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--trials", type=int, default=CollectConfig.n_trials, help="number of trials")
+    p.add_argument("--samples", type=int, default=CollectConfig.n_samples, help="samples per trial (125 Hz)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed")
+    p.add_argument("--plant", choices=["axis", "mjx"], default="axis", help="plant")
+    p.add_argument("--stiffness-spread", type=float, default=0.0, help="relative per-trial sponge stiffness variation")
+
+
+def main(args) -> int:
+    cfg = CollectConfig(
+        n_trials=args.trials, n_samples=args.samples, seed=args.seed, plant=args.plant,
+        stiffness_spread=args.stiffness_spread,
+    )
+    out = Path(args.out)
+    with OutputLock(out):
+        logs = collect(cfg, progress=True)
+        path = write_collected(out, logs, cfg)
+        write_manifest(out, to_dict(cfg), seed=cfg.seed)
+    lost = logs["contact_lost"].mean()
+    print(f"wrote {path} ({logs['z'].size} samples, {cfg.n_trials} trials, contact lost in {lost:.1%} of samples)")
+    return 0

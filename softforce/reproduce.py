@@ -1,0 +1,545 @@
+"""The study, end to end: `softforce reproduce --out DIR`.
+
+Stages (each written atomically under DIR; a rerun with the same arguments skips
+finished stages):
+
+1. ``collect``: compliance-controller data on position references (`softforce.collect`).
+2. ``train``: the neural sponge model (`softforce.train`), its test MAE.
+3. ``tune``: every fixed-gain controller (P, PI, P+FF, PI+FF) per reference shape on the
+   "old" references: a vmapped search over declared log ranges with the same number of
+   candidates each, best by the metric on training seeds.
+4. ``tune_ac``: the actor-critic's hyperparameters, the same number of candidates, random
+   search over declared ranges; each candidate trains two episodes then is scored on a third.
+5. ``evaluate``: held-out seeds, old and new references, gains unchanged; the actor-critic
+   trains two episodes on the old reference and keeps learning while evaluated.
+6. ``report``: ``results.json``, ``tables.md``, PNG plots and a one-screen summary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import metrics as metrics_lib
+from . import trajectories as tr
+from ._io import OutputLock, atomic_write_json, atomic_write_text, write_manifest
+from .config import to_dict
+from .control import (
+    ActorCriticController,
+    ActorCriticParams,
+    FeedforwardParams,
+    FeedforwardPIController,
+    PController,
+    PIController,
+    PIParams,
+    PParams,
+)
+from .errors import SoftforceError, UsageError
+from .plants import make_plant
+from .rollout import rollout, rollout_trials
+
+__all__ = ["ReproduceConfig", "SCALES", "reproduce", "add_arguments", "main", "CONTROLLERS"]
+
+CONTROLLERS = ("P", "PI", "P+FF", "PI+FF", "AC")
+SHAPES = ("sinusoid", "step")
+FAILED_COST = 1.0e6
+
+# Declared search ranges (log-uniform), the same for every controller that has the gain.
+KP_RANGE = (1e-5, 1e-2)  # m/s per N
+KI_RANGE = (1e-4, 1e-1)  # m/s per N s
+AC_RANGES = {
+    "actor_lr": (1e-11, 1e-7),
+    "critic_lr": (1e-6, 1e-3),
+    "explore_var": (1e-9, 1e-6),
+    "explore_boost": (1.0, 100.0),
+    "lam": (0.5, 0.95),
+}
+AC_STUDY = {
+    "sinusoid": {"q11": -1e7, "q22": -1e7, "r": 0.0},
+    "step": {"q11": -1e6, "q22": -1e7, "r": -1e7},
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ReproduceConfig:
+    """Settings of `reproduce`; `SCALES` holds the presets.
+
+    Attributes:
+      scale: preset name, recorded for the report.
+      collect_trials: data-collection trials (3300 samples each).
+      epochs: training epochs of the neural model (300 in the study).
+      n_candidates: candidates per controller and shape in the tuning search.
+      tune_seeds: seeds each candidate is scored on.
+      eval_seeds: held-out seeds of the final evaluation (>= 5).
+      ac_train_trials: actor-critic training episodes before evaluation (2 in the study).
+      tune_plant, eval_plant: ``"axis"`` or ``"mjx"``.
+      seed: master seed.
+    """
+
+    scale: str = "cpu"
+    collect_trials: int = 20
+    epochs: int = 300
+    n_candidates: int = 64
+    tune_seeds: int = 2
+    eval_seeds: int = 5
+    ac_train_trials: int = 2
+    tune_plant: str = "axis"
+    eval_plant: str = "axis"
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.eval_seeds < 1 or self.tune_seeds < 1 or self.n_candidates < 1 or self.collect_trials < 1:
+            raise UsageError("collect_trials, n_candidates, tune_seeds and eval_seeds must be >= 1")
+        if self.epochs < 1:
+            raise UsageError(f"epochs must be >= 1 (got {self.epochs})")
+        for name in ("tune_plant", "eval_plant"):
+            if getattr(self, name) not in ("axis", "mjx"):
+                raise UsageError(f"{name} must be 'axis' or 'mjx' (got {getattr(self, name)!r})")
+
+
+SCALES = {
+    "tiny": ReproduceConfig(scale="tiny", collect_trials=5, epochs=3, n_candidates=4, tune_seeds=1, eval_seeds=2, ac_train_trials=1),
+    "cpu": ReproduceConfig(),
+    "paper": ReproduceConfig(scale="paper", collect_trials=64, epochs=300, n_candidates=1024, tune_seeds=8, eval_seeds=32, eval_plant="mjx"),
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Candidates
+
+
+def _log_grid(lo, hi, n):
+    return np.exp(np.linspace(np.log(lo), np.log(hi), n))
+
+
+def gain_candidates(name: str, n: int) -> dict[str, np.ndarray]:
+    """The declared search grid of a fixed-gain controller: n candidates (a 2-D grid for PI)."""
+    if name in ("P", "P+FF"):
+        return {"kp": _log_grid(*KP_RANGE, n), "ki": np.zeros(n)}
+    side = max(int(round(np.sqrt(n))), 1)
+    kp, ki = np.meshgrid(_log_grid(*KP_RANGE, side), _log_grid(*KI_RANGE, side), indexing="ij")
+    return {"kp": kp.ravel(), "ki": ki.ravel()}
+
+
+def ac_candidates(n: int, seed: int) -> dict[str, np.ndarray]:
+    """Random search candidates of the actor-critic (log-uniform in `AC_RANGES`, lam uniform)."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for k, (lo, hi) in AC_RANGES.items():
+        u = rng.uniform(size=n)
+        out[k] = lo + u * (hi - lo) if k == "lam" else np.exp(np.log(lo) + u * (np.log(hi) - np.log(lo)))
+    return out
+
+
+def _ac_params(shape: str, c: dict) -> ActorCriticParams:
+    w = AC_STUDY[shape]
+    return ActorCriticParams(
+        actor_lr=c["actor_lr"], critic_lr=c["critic_lr"], lam=c["lam"],
+        explore_var=c["explore_var"], explore_var_init=c["explore_var"] * c["explore_boost"],
+        q11=w["q11"], q22=w["q22"], r=w["r"],
+    )
+
+
+def _controller(name: str):
+    return {"P": PController(), "PI": PIController(), "P+FF": FeedforwardPIController(),
+            "PI+FF": FeedforwardPIController(), "AC": ActorCriticController()}[name]
+
+
+def _fixed_params(name: str, kp, ki, ff):
+    if name == "P":
+        return PParams(kp)
+    if name == "PI":
+        return PIParams(kp, ki)
+    return FeedforwardParams(kp_mps_per_n=kp, ki_mps_per_ns=ki, neural=ff["neural"], filter=ff["filter"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Batched evaluation
+
+
+def _reference(shape: str, which: str):
+    return tr.study_force_reference(shape, which)
+
+
+def _scores(trace, status, shape: str):
+    """Per-rollout metrics (numpy) from a batch of traces (..., T)."""
+    f, r = np.asarray(trace.force_n), np.asarray(trace.force_ref_n)
+    mse = np.mean((r - f) ** 2, axis=-1)
+    out = {
+        "mse": mse,
+        "contact_losses": np.asarray(metrics_lib.count_events(~np.asarray(trace.contact), count_initial=False)),
+        "failed": np.asarray(status) != 0,
+    }
+    if shape == "step":
+        onsets = tr.study_step_onsets(n_samples=f.shape[-1])
+        sm = jax.vmap(lambda ff, rr: metrics_lib.step_metrics(ff, rr, onsets))(f.reshape(-1, f.shape[-1]), r.reshape(-1, r.shape[-1]))
+        lead = f.shape[:-1]
+        out["transition_samples"] = np.asarray(sm.transition_samples).reshape(lead + (-1,))
+        out["transition_mean"] = np.asarray(sm.transition_mean).reshape(lead)
+        out["steady_state_mse"] = np.asarray(sm.steady_state_mse).reshape(lead)
+    return out
+
+
+def run_fixed(plant, pparams, name, kp, ki, ff, ref, keys):
+    """Rollouts of a fixed-gain controller: candidates (C,) x seeds (S,) -> traces (C, S, T)."""
+    ctrl = _controller(name)
+
+    def one(kp_, ki_, key):
+        out = rollout(plant, pparams, ctrl, _fixed_params(name, kp_, ki_, ff), key, force_ref=ref)
+        return out.trace, out.status
+
+    f = jax.vmap(jax.vmap(one, in_axes=(None, None, 0)), in_axes=(0, 0, None))
+    return jax.jit(f)(jnp.asarray(kp), jnp.asarray(ki), keys)
+
+
+def run_ac(plant, pparams, shape, cands, train_ref, eval_ref, n_train, keys):
+    """Actor-critic: n_train episodes on train_ref, then one on eval_ref (learning on); last-trial traces (C, S, T)."""
+    ctrl = ActorCriticController()
+    stack = lambda *rs: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *rs)  # noqa: E731
+    refs = stack(*([train_ref] * n_train + [eval_ref]))
+
+    def one(c, key):
+        out = rollout_trials(plant, pparams, ctrl, _ac_params(shape, c), key, force_refs=refs)
+        last = jax.tree_util.tree_map(lambda x: x[-1], out.trace)
+        return last, out.status[-1] | jnp.bitwise_or.reduce(out.status)
+
+    f = jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None))
+    cj = {k: jnp.asarray(v) for k, v in cands.items()}
+    return jax.jit(f)(cj, keys)
+
+
+def _cost(scores):
+    return np.where(scores["failed"], FAILED_COST, scores["mse"]).mean(axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# The pipeline
+
+
+class _Stages:
+    def __init__(self, out: Path):
+        self.dir = out / "stages"
+
+    def done(self, name):
+        return (self.dir / f"{name}.json").exists()
+
+    def load(self, name):
+        return json.loads((self.dir / f"{name}.json").read_text())
+
+    def save(self, name, obj):
+        atomic_write_json(self.dir / f"{name}.json", obj)
+
+
+def _load_ff(model_dir: Path):
+    from . import model as model_lib
+    from . import signal
+
+    m = model_lib.load_model(model_dir)
+    return {"neural": model_lib.neural_params(m), "filter": signal.butterworth_coeffs(0.5, 125.0, 2)}
+
+
+def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True, log=print) -> dict:
+    """Run the study end to end into `out_dir`; returns the results dict (also `results.json`)."""
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_path = out / "config.json"
+    if cfg_path.exists():
+        old = json.loads(cfg_path.read_text())
+        if old != to_dict(cfg):
+            raise UsageError(
+                f"{out} holds a run with another configuration ({cfg_path}); use another --out or the same options"
+            )
+    else:
+        atomic_write_json(cfg_path, to_dict(cfg))
+    write_manifest(out, to_dict(cfg), seed=cfg.seed)
+    stages = _Stages(out)
+    t_start = time.time()
+    timings = stages.load("timings") if stages.done("timings") else {}
+
+    def stage(name):
+        if stages.done(name):
+            log(f"[{name}] done earlier, skipped")
+            return False
+        log(f"[{name}] ...")
+        timings[name] = -time.time()
+        return True
+
+    def finish(name, obj):
+        stages.save(name, obj)
+        timings[name] += time.time()
+        stages.save("timings", timings)
+        log(f"[{name}] finished in {timings[name]:.1f} s")
+
+    # 1. collect
+    if stage("collect"):
+        from .collect import CollectConfig, collect, write_collected
+
+        ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant)
+        logs = collect(ccfg, progress=progress)
+        path = write_collected(out / "data", logs, ccfg)
+        finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
+                           "contact_lost_fraction": float(logs["contact_lost"].mean())})
+    data_path = out / stages.load("collect")["path"]
+
+    # 2. train
+    if stage("train"):
+        from .model import TrainConfig
+        from .train import run_train
+
+        summary = run_train([data_path], out / "model", TrainConfig(epochs=cfg.epochs, seed=cfg.seed))
+        finish("train", {"test_mae": float(summary["test_mae_mps"]), "test_max_abs_error": float(summary["test_max_abs_error_mps"])})
+    model_info = stages.load("train")
+    ff = _load_ff(out / "model")
+
+    tune_plant = make_plant(cfg.tune_plant)
+    tune_pp = tune_plant.default_params()
+    key = jax.random.key(cfg.seed)
+    k_tune, k_eval = jax.random.split(key)
+    tune_keys = jax.random.split(k_tune, cfg.tune_seeds)
+
+    # 3. tune the fixed-gain controllers
+    if stage("tune"):
+        best = {}
+        jobs = [(n, s) for n in ("P", "PI", "P+FF", "PI+FF") for s in SHAPES]
+        for name, shape in (tqdm(jobs, desc="tune", unit="search") if progress else jobs):
+            c = gain_candidates(name, cfg.n_candidates)
+            trace, status = run_fixed(tune_plant, tune_pp, name, c["kp"], c["ki"], ff, _reference(shape, "old"), tune_keys)
+            cost = _cost(_scores(trace, status, shape))
+            i = int(np.argmin(cost))
+            best[f"{name}/{shape}"] = {"kp_mps_per_n": float(c["kp"][i]), "ki_mps_per_ns": float(c["ki"][i]),
+                                       "cost": float(cost[i]), "candidates": int(len(cost))}
+        finish("tune", best)
+    gains = stages.load("tune")
+
+    # 4. tune the actor-critic
+    if stage("tune_ac"):
+        best = {}
+        for shape in (tqdm(SHAPES, desc="tune AC", unit="search") if progress else SHAPES):
+            c = ac_candidates(cfg.n_candidates, cfg.seed + (0 if shape == "sinusoid" else 1))
+            ref = _reference(shape, "old")
+            trace, status = run_ac(tune_plant, tune_pp, shape, c, ref, ref, cfg.ac_train_trials, tune_keys)
+            cost = _cost(_scores(trace, status, shape))
+            i = int(np.argmin(cost))
+            best[shape] = {k: float(v[i]) for k, v in c.items()} | {"cost": float(cost[i]), "candidates": int(len(cost))}
+        finish("tune_ac", best)
+    ac_best = stages.load("tune_ac")
+
+    # 5. evaluate on held-out seeds
+    eval_plant = make_plant(cfg.eval_plant)
+    eval_pp = eval_plant.default_params()
+    eval_keys = jax.random.split(jax.random.fold_in(k_eval, 1), cfg.eval_seeds)
+    traces_path = out / "stages" / "traces.npz"
+    if stage("evaluate"):
+        res, arrays = {}, {}
+        jobs = [(n, s, w) for n in CONTROLLERS for s in SHAPES for w in ("old", "new")]
+        for name, shape, which in (tqdm(jobs, desc="evaluate", unit="case") if progress else jobs):
+            ref = _reference(shape, which)
+            if name == "AC":
+                c = {k: np.asarray([v]) for k, v in ac_best[shape].items() if k in AC_RANGES}
+                trace, status = run_ac(eval_plant, eval_pp, shape, c, _reference(shape, "old"), ref, cfg.ac_train_trials, eval_keys)
+            else:
+                g = gains[f"{name}/{shape}"]
+                trace, status = run_fixed(eval_plant, eval_pp, name, [g["kp_mps_per_n"]], [g["ki_mps_per_ns"]], ff, ref, eval_keys)
+            sc = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], _scores(trace, status, shape))
+            entry = {"mse": float(sc["mse"].mean()), "mse_std": float(sc["mse"].std()),
+                     "contact_losses": int(sc["contact_losses"].sum()), "failed_trials": int(sc["failed"].sum()),
+                     "seeds": int(cfg.eval_seeds)}
+            if shape == "step":
+                ts = sc["transition_samples"]
+                entry |= {"transition_samples": [int(v) for v in np.round(ts.mean(axis=0))],
+                          "transition_samples_std": [float(v) for v in ts.std(axis=0)],
+                          "transition_mean": float(sc["transition_mean"].mean()),
+                          "transition_mean_std": float(sc["transition_mean"].std()),
+                          "steady_state_mse": float(np.nanmean(sc["steady_state_mse"])),
+                          "steady_state_mse_std": float(np.nanstd(sc["steady_state_mse"]))}
+            res.setdefault(shape, {}).setdefault(which, {})[name] = entry
+            tag = f"{name}|{shape}|{which}"
+            arrays[f"{tag}|force"] = np.asarray(trace.force_n)[0, 0]
+            arrays[f"{tag}|ref"] = np.asarray(trace.force_ref_n)[0, 0]
+            arrays[f"{tag}|v"] = np.asarray(trace.v_cmd_mps)[0, 0]
+        import io
+
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        from ._io import atomic_write_bytes
+
+        atomic_write_bytes(traces_path, buf.getvalue())
+        finish("evaluate", res)
+    res = stages.load("evaluate")
+
+    # 6. report
+    from . import __version__
+
+    results = {
+        "sinusoid": {w: {c: {k: v for k, v in res["sinusoid"][w][c].items()} for c in CONTROLLERS} for w in ("old", "new")},
+        "step": {w: {c: res["step"][w][c] for c in CONTROLLERS} for w in ("old", "new")},
+        "model": model_info,
+        "plant": cfg.eval_plant,
+        "tune_plant": cfg.tune_plant,
+        "seeds": cfg.eval_seeds,
+        "softforce_version": __version__,
+        "gains": gains,
+        "actor_critic": ac_best,
+        "scale": cfg.scale,
+        "timings_s": timings,
+    }
+    atomic_write_json(out / "results.json", results)
+    atomic_write_text(out / "tables.md", tables_markdown(results))
+    traces = dict(np.load(traces_path))
+    _plots(out, results, traces)
+    summary = summary_text(results)
+    log(summary)
+    log(f"total {time.time() - t_start:.1f} s this run; outputs in {out}/ (results.json, tables.md, *.png)")
+    return results
+
+
+# ---------------------------------------------------------------------------------------------
+# Reporting
+
+
+def _findings(r) -> list[str]:
+    so, sn, st = r["sinusoid"]["old"], r["sinusoid"]["new"], r["step"]["old"]
+    lines = []
+
+    def verdict(ok):
+        return "reproduced" if ok else "NOT reproduced"
+
+    ff_p = so["P+FF"]["mse"] < so["P"]["mse"]
+    ff_pi = so["PI+FF"]["mse"] < so["PI"]["mse"]
+    lines.append(f"- Feedforward lowers the old-sinusoid MSE of P ({so['P']['mse']:.3g} -> {so['P+FF']['mse']:.3g} N^2) "
+                 f"and PI ({so['PI']['mse']:.3g} -> {so['PI+FF']['mse']:.3g} N^2): {verdict(ff_p and ff_pi)}.")
+    no_faster = st["P+FF"]["transition_mean"] >= st["P"]["transition_mean"] - 1 and st["PI+FF"]["transition_mean"] >= st["PI"]["transition_mean"] - 1
+    lines.append(f"- Feedforward does not shorten step transitions (P {st['P']['transition_mean']:.0f} vs P+FF {st['P+FF']['transition_mean']:.0f}, "
+                 f"PI {st['PI']['transition_mean']:.0f} vs PI+FF {st['PI+FF']['transition_mean']:.0f} samples): {verdict(no_faster)}.")
+    ac_best = min(so, key=lambda c: so[c]["mse"]) == "AC"
+    lines.append(f"- The actor-critic has the lowest old-sinusoid MSE: {verdict(ac_best)} (best: {min(so, key=lambda c: so[c]['mse'])}).")
+    deg = {c: sn[c]["mse"] / max(so[c]["mse"], 1e-12) for c in CONTROLLERS}
+    lines.append(f"- The actor-critic degrades least on the new sinusoid (new/old MSE ratio): {verdict(min(deg, key=deg.get) == 'AC')} "
+                 f"({', '.join(f'{c} x{v:.2g}' for c, v in deg.items())}).")
+    fastest = min(st, key=lambda c: st[c]["transition_mean"])
+    lines.append(f"- The actor-critic has the fastest step transitions: {verdict(fastest == 'AC')} (fastest: {fastest}).")
+    return lines
+
+
+def tables_markdown(r) -> str:
+    """The study's tables: MSE per controller (sinusoids), transitions and steady-state MSE (steps)."""
+    lines = ["# softforce reproduction of the study", ""]
+    lines.append(f"Plant of the final evaluation: **{r['plant']}** (tuning on the {r['tune_plant']} plant); "
+                 f"{r['seeds']} held-out seeds, mean +- standard deviation. Scale preset: {r['scale']}.")
+    lines.append(f"Neural model: test MAE {r['model']['test_mae']:.3g} m/s, max abs error {r['model']['test_max_abs_error']:.3g} m/s.")
+    lines.append("")
+    for which, title in (("old", "original references (gains tuned here)"), ("new", "new references (gains unchanged)")):
+        lines += [f"## Sinusoid, {title}", "", "| controller | MSE (N^2) | contact losses | failed trials |", "| --- | --- | --- | --- |"]
+        for c in CONTROLLERS:
+            e = r["sinusoid"][which][c]
+            lines.append(f"| {c} | {e['mse']:.4g} +- {e['mse_std']:.2g} | {e['contact_losses']} | {e['failed_trials']} |")
+        lines.append("")
+    for which, title in (("old", "original step, 5 N"), ("new", "new step, 10 N")):
+        lines += [f"## Step, {title}", "", "| controller | step 1 | step 2 | step 3 | mean transition (samples) | steady-state MSE (N^2) |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for c in CONTROLLERS:
+            e = r["step"][which][c]
+            ts = " | ".join(str(v) for v in e["transition_samples"])
+            lines.append(f"| {c} | {ts} | {e['transition_mean']:.1f} +- {e['transition_mean_std']:.1f} | "
+                         f"{e['steady_state_mse']:.4g} +- {e['steady_state_mse_std']:.2g} |")
+        lines.append("")
+    lines += ["## The study's findings in simulation", ""] + _findings(r) + [""]
+    lines += ["## Tuned gains (old references)", "", "| controller / shape | kp (m/s/N) | ki (m/s/Ns) | cost |", "| --- | --- | --- | --- |"]
+    for k, g in r["gains"].items():
+        lines.append(f"| {k} | {g['kp_mps_per_n']:.3g} | {g['ki_mps_per_ns']:.3g} | {g['cost']:.4g} |")
+    lines += ["", "Actor-critic hyperparameters: " + "; ".join(
+        f"{s}: " + ", ".join(f"{k}={v:.3g}" for k, v in d.items()) for s, d in r["actor_critic"].items()), ""]
+    return "\n".join(lines)
+
+
+def summary_text(r) -> str:
+    rows = [f"softforce reproduce: plant {r['plant']}, {r['seeds']} seeds, model test MAE {r['model']['test_mae']:.3g} m/s",
+            f"{'':8s}{'sin old MSE':>14s}{'sin new MSE':>14s}{'step old tr.':>14s}{'step new tr.':>14s}"]
+    for c in CONTROLLERS:
+        rows.append(f"{c:8s}{r['sinusoid']['old'][c]['mse']:14.4g}{r['sinusoid']['new'][c]['mse']:14.4g}"
+                    f"{r['step']['old'][c]['transition_mean']:14.1f}{r['step']['new'][c]['transition_mean']:14.1f}")
+    return "\n".join(rows + _findings(r))
+
+
+def _plots(out: Path, r, traces) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._io import atomic_savefig
+
+    t = None
+    for shape in SHAPES:
+        for which in ("old", "new"):
+            fig, axes = plt.subplots(len(CONTROLLERS), 2, figsize=(12, 2.2 * len(CONTROLLERS)), sharex=True)
+            for i, c in enumerate(CONTROLLERS):
+                f = traces[f"{c}|{shape}|{which}|force"]
+                ref = traces[f"{c}|{shape}|{which}|ref"]
+                t = np.arange(len(f)) * tr.DT_S
+                axes[i, 0].plot(t, ref, "k--", lw=1, label="reference")
+                axes[i, 0].plot(t, f, lw=1, label=c)
+                axes[i, 0].set_ylabel(f"{c}\nforce (N)")
+                axes[i, 1].plot(t, ref - f, lw=1, color="tab:red")
+                axes[i, 1].set_ylabel("error (N)")
+                axes[i, 0].legend(loc="upper right", fontsize=7)
+            axes[-1, 0].set_xlabel("time (s)")
+            axes[-1, 1].set_xlabel("time (s)")
+            fig.suptitle(f"Force tracking, {shape}, {which} reference (seed 0, {r['plant']} plant)")
+            fig.tight_layout()
+            with atomic_savefig(out / f"tracking_{shape}_{which}.png") as tmp:
+                fig.savefig(tmp, dpi=90)
+            plt.close(fig)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    x = np.arange(len(CONTROLLERS))
+    for j, which in enumerate(("old", "new")):
+        axes[0].bar(x + 0.4 * j, [r["sinusoid"][which][c]["mse"] for c in CONTROLLERS], 0.4,
+                    yerr=[r["sinusoid"][which][c]["mse_std"] for c in CONTROLLERS], label=which)
+        axes[1].bar(x + 0.4 * j, [r["step"][which][c]["transition_mean"] for c in CONTROLLERS], 0.4,
+                    yerr=[r["step"][which][c]["transition_mean_std"] for c in CONTROLLERS], label=which)
+    for ax, title, yl in ((axes[0], "Sinusoid", "force MSE (N^2)"), (axes[1], "Step", "mean transition (samples)")):
+        ax.set_xticks(x + 0.2, CONTROLLERS)
+        ax.set_title(title)
+        ax.set_ylabel(yl)
+        ax.set_yscale("log")
+        ax.legend()
+    fig.suptitle(f"softforce reproduction ({r['plant']} plant, {r['seeds']} seeds)")
+    fig.tight_layout()
+    with atomic_savefig(out / "summary.png") as tmp:
+        fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--out", required=True, help="output folder (a rerun into it resumes finished stages)")
+    p.add_argument("--scale", choices=sorted(SCALES), default="cpu",
+                   help="preset: tiny (seconds, for tests), cpu (about 10 min on 2 cores), paper (GPU: thousands of rollouts, MJX evaluation)")
+    p.add_argument("--seed", type=int, default=0, help="master seed")
+    p.add_argument("--eval-plant", choices=["axis", "mjx"], default=None, help="plant of the final evaluation (default: the preset's)")
+    p.add_argument("--candidates", type=int, default=None, help="tuning candidates per controller and shape")
+    p.add_argument("--eval-seeds", type=int, default=None, help="held-out evaluation seeds")
+    p.add_argument("--epochs", type=int, default=None, help="neural-model training epochs")
+
+
+def main(args) -> int:
+    cfg = SCALES[args.scale]
+    over = {"seed": args.seed}
+    for arg, field in (("eval_plant", "eval_plant"), ("candidates", "n_candidates"), ("eval_seeds", "eval_seeds"), ("epochs", "epochs")):
+        if getattr(args, arg) is not None:
+            over[field] = getattr(args, arg)
+    cfg = dataclasses.replace(cfg, **over)
+    with OutputLock(args.out):
+        reproduce(args.out, cfg)
+    return 0
