@@ -241,7 +241,7 @@ def _load_ff(model_dir: Path):
     from . import signal
 
     m = model_lib.load_model(model_dir)
-    return {"neural": model_lib.neural_params(m), "filter": signal.butterworth_coeffs(0.5, 125.0, 2)}
+    return {"neural": m.params, "filter": signal.butterworth_coeffs(0.5, 125.0, 2)}
 
 
 def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True, log=print) -> dict:

@@ -45,18 +45,23 @@ def test_feedforward_adds_network_velocity_after_warmup():
     from softforce import model, signal
 
     coeffs = signal.butterworth_coeffs(0.5, 125.0, 2)
-    neural = model.init_neural_params(jax.random.key(0)) if hasattr(model, "init_neural_params") else None
-    if neural is None:
-        pytest.skip("model.init_neural_params not available")
+    neural = model.SpongeModel.init(jax.random.key(0)).params
     ctrl = C.FeedforwardPIController()
     p = C.FeedforwardParams(kp_mps_per_n=1e-3, ki_mps_per_ns=0.0, neural=neural, filter=coeffs, warmup_samples=2)
     s = ctrl.init(p, None)
-    outs = []
+    outs, ffs, z_prev = [], [], 0.0
+    fstate = signal.lowpass_init(coeffs, 0.0)
     for t in range(4):
-        s, v = ctrl.step(p, s, C.ControlInput.of(force_n=0.0, force_ref_n=1.0, step=t))
+        z = 1e-3 * t
+        s, v = ctrl.step(p, s, C.ControlInput.of(force_n=0.0, force_ref_n=1.0, z_m=z, step=t))
+        fstate, zf = signal.lowpass_step(coeffs, fstate, z)
+        ffs.append(float(model.apply(neural, jnp.stack([jnp.float32(1.0), jnp.float32(z_prev), zf]))))
+        z_prev = float(zf)
         outs.append(float(v))
-    assert outs[0] == pytest.approx(1e-3) and outs[1] == pytest.approx(1e-3)
-    assert outs[2] == pytest.approx(1e-3 + float(s.v_ff_mps), rel=1e-3, abs=1e-9) or outs[3] != outs[1]
+    assert outs[0] == pytest.approx(1e-3) and outs[1] == pytest.approx(1e-3)  # warm-up: feedback only
+    for t in (2, 3):
+        assert outs[t] == pytest.approx(1e-3 + ffs[t], rel=1e-5, abs=1e-9)
+    assert ffs[2] != 0.0
 
 
 def test_bad_gains_raise():
