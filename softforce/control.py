@@ -62,6 +62,7 @@ class ControlInput:
       z_ref_m: reference position (m) (compliance controller).
       z_ref_rate_mps: reference velocity (m/s) (compliance controller).
       step: sample index within the trial.
+      active: False while the arm is halted (protective stop): learning controllers pause.
     """
 
     force_n: jax.Array
@@ -70,11 +71,13 @@ class ControlInput:
     z_ref_m: jax.Array
     z_ref_rate_mps: jax.Array
     step: jax.Array
+    active: jax.Array = True
 
     @classmethod
-    def of(cls, force_n=0.0, z_m=0.0, force_ref_n=0.0, z_ref_m=0.0, z_ref_rate_mps=0.0, step=0):
+    def of(cls, force_n=0.0, z_m=0.0, force_ref_n=0.0, z_ref_m=0.0, z_ref_rate_mps=0.0, step=0, active=True):
         f = lambda x: jnp.asarray(x, dtype=float)  # noqa: E731
-        return cls(f(force_n), f(z_m), f(force_ref_n), f(z_ref_m), f(z_ref_rate_mps), jnp.asarray(step, jnp.int32))
+        return cls(f(force_n), f(z_m), f(force_ref_n), f(z_ref_m), f(z_ref_rate_mps), jnp.asarray(step, jnp.int32),
+                   jnp.asarray(active, bool))
 
 
 class Controller:
@@ -443,7 +446,7 @@ class ActorCriticController(Controller):
         integral = state.integral_ns + e * self.dt_s
         x = jnp.stack([e, integral])
         decay = jnp.exp(-state.samples.astype(float) / params.decay_samples)
-        lr_mult = params.learn * (1.0 + (params.lr_boost - 1.0) * decay)
+        lr_mult = params.learn * inp.active * (1.0 + (params.lr_boost - 1.0) * decay)
 
         phi_prev = self.phi(state.prev_x)
         r = self.reward(params, state.prev_x, state.prev_u)
@@ -457,7 +460,6 @@ class ActorCriticController(Controller):
         var = params.explore_var + (params.explore_var_init - params.explore_var) * decay
         du = jnp.sqrt(var) * jax.random.normal(k) * jnp.minimum(params.learn, 1.0)
         u = jnp.clip(actor_w @ self.phi(x) + du, -self.max_speed_mps, self.max_speed_mps)
-        du = u - actor_w @ self.phi(x)  # the exploration actually applied after the clamp
         new = ActorCriticState(
             actor_w=actor_w,
             critic_w=critic_w,

@@ -146,7 +146,7 @@ def rollout(
         pstate, cstate, force_n, z_m, stopped, stop_step = carry
         fr, zr, zrr = xs
         t = pstate.step
-        inp = ControlInput(force_n=force_n, z_m=z_m, force_ref_n=fr, z_ref_m=zr, z_ref_rate_mps=zrr, step=t)
+        inp = ControlInput(force_n=force_n, z_m=z_m, force_ref_n=fr, z_ref_m=zr, z_ref_rate_mps=zrr, step=t, active=~stopped)
         cstate, v = controller.step(ctrl_params, cstate, inp)
         v = jnp.clip(v, -safety.max_speed_mps, safety.max_speed_mps)
         v = jnp.where(stopped, 0.0, v)
