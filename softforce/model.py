@@ -351,6 +351,9 @@ def shuffle_indices(key, n: int, rounds: int = 6):
     return x.astype(jnp.int32)
 
 
+_UNROLL = 1
+
+
 def _schedule(config: TrainConfig):
     lr, decay = config.learning_rate, config.lr_decay
     return lambda count: lr / (1.0 + decay * count)
@@ -408,7 +411,7 @@ def make_trainer(config: TrainConfig, n_train: int, target_scale_mps: float = 1.
             return (optax.apply_updates(params, updates), opt_state), (loss, mae)
 
         # one gather per epoch, then the scan slices batches off the leading axis
-        (params, opt_state), (losses, maes) = jax.lax.scan(step, (state.params, state.opt_state), (X[batches], y[batches]))
+        (params, opt_state), (losses, maes) = jax.lax.scan(step, (state.params, state.opt_state), (X[batches], y[batches]), unroll=_UNROLL)
         val_loss, val_mae = loss_fn(params, Xv, yv)
         hist = {
             "train_loss": jnp.mean(losses),
