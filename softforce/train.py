@@ -1,0 +1,417 @@
+"""``softforce train``: fit the neural sponge model to logs, in resumable jitted chunks.
+
+``run_train(data_paths, out_dir, config)`` reads and validates the logs, builds the
+dataset (per-trial zero-phase filtering, random split, scalers on the training
+split), trains `softforce.model.SpongeMLP` in jitted chunks of
+``config.chunk_epochs`` epochs driven from a short Python loop (a tqdm bar shows
+progress; after each chunk the training state is saved atomically, so a killed run
+started again with the same data and settings resumes from the last finished chunk
+and ends bitwise-identical to an uninterrupted one), then writes into ``out_dir``:
+
+* ``model/`` -- the checkpoint (`softforce.model.save_model`; `load_model` reads it);
+* ``history.csv`` -- epoch, train_loss, val_loss, train_mae_mps, val_mae_mps;
+* ``metrics.json`` -- test MAE and max abs error (m/s), per-split metrics, sample counts;
+* ``inputs_filtered.png``, ``features_scaled.png``, ``loss.png``, ``predictions.png``;
+* ``manifest.json`` -- configuration, seed, versions, command line;
+* ``train_state.npz`` -- the resumable training state.
+
+Every file is written atomically and the folder is locked (`softforce._io.OutputLock`).
+The same data, configuration and seed give bitwise-identical results on a CPU.
+
+Command line (mounted by `softforce.cli` as ``softforce train``)::
+
+    softforce train --data run1.csv run2.csv --out runs/sponge [--epochs 300] [--batch-size 128]
+                    [--seed 0] [--sample-rate 125] [--config train.json] [--fresh] [--no-progress]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _io
+from .config import load_config, to_dict
+from .data import Dataset, Scaler, make_dataset, read_log
+from .errors import SoftforceError, UsageError
+from .model import HISTORY_KEYS, SpongeModel, TrainConfig, check_history, make_trainer, predict, save_model
+
+__all__ = ["run_train", "add_train_arguments", "train_main", "TARGET_MAE_MPS"]
+
+TARGET_MAE_MPS = 1.0e-4
+"""The accuracy the study reported (1.04e-4 m/s), the bar for held-out test MAE."""
+
+STATE_FILE = "train_state.npz"
+STATE_FORMAT = 1
+
+
+# --------------------------------------------------------------------------- resumable state
+
+
+def _fingerprint(config: TrainConfig, data_paths, ds: Dataset) -> str:
+    """What must match to resume: settings that change the result (not epochs/chunking) and the data."""
+    cfg = to_dict(config)
+    cfg.pop("epochs")
+    cfg.pop("chunk_epochs")
+    h = hashlib.sha256(json.dumps(cfg, sort_keys=True).encode())
+    for p in data_paths:
+        h.update(hashlib.sha256(Path(p).read_bytes()).digest())
+    h.update(json.dumps(ds.summary(), sort_keys=True).encode())
+    h.update(jax.__version__.encode())
+    return h.hexdigest()
+
+
+def _is_key(x) -> bool:
+    return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _save_state(path: Path, state, history: dict, fingerprint: str) -> None:
+    leaves = jax.tree.leaves(state)
+    arrays = {}
+    for i, leaf in enumerate(leaves):
+        arrays[f"leaf_{i:03d}"] = np.asarray(jax.random.key_data(leaf) if _is_key(leaf) else leaf)
+    for k in HISTORY_KEYS:
+        arrays[f"history_{k}"] = np.asarray(history[k], np.float32)
+    arrays["meta"] = np.array(json.dumps({"format": STATE_FORMAT, "fingerprint": fingerprint, "n_leaves": len(leaves)}))
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    _io.atomic_write_bytes(path, buf.getvalue())
+
+
+def _load_state(path: Path, template, fingerprint: str):
+    """(state, history) from a saved chunk, or None when absent, stale or unreadable."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            if meta.get("format") != STATE_FORMAT or meta.get("fingerprint") != fingerprint:
+                return None
+            leaves, treedef = jax.tree.flatten(template)
+            if meta.get("n_leaves") != len(leaves):
+                return None
+            new = []
+            for i, ref in enumerate(leaves):
+                a = z[f"leaf_{i:03d}"]
+                if _is_key(ref):
+                    new.append(jax.random.wrap_key_data(jnp.asarray(a), impl=jax.random.key_impl(ref)))
+                else:
+                    if a.shape != np.shape(ref) or a.dtype != np.asarray(ref).dtype:
+                        return None
+                    new.append(jnp.asarray(a))
+            history = {k: list(z[f"history_{k}"]) for k in HISTORY_KEYS}
+    except (OSError, ValueError, KeyError, EOFError):
+        return None
+    state = jax.tree.unflatten(treedef, new)
+    if any(len(v) != int(state.epoch) for v in history.values()):
+        return None
+    return state, history
+
+
+# --------------------------------------------------------------------------- the job
+
+
+def run_train(
+    data_paths: Sequence[str | os.PathLike],
+    out_dir: str | os.PathLike,
+    config: TrainConfig = TrainConfig(),
+    *,
+    sample_rate_hz: float | None = None,
+    progress: bool = True,
+    resume: bool = True,
+) -> dict:
+    """Train the sponge model on logs and write the checkpoint, history, metrics and plots.
+
+    Args:
+      data_paths: one or more log CSVs (see `softforce.data`).
+      out_dir: output folder (created; locked while the run lasts).
+      config: `TrainConfig` (epochs, batch size, seed, ...).
+      sample_rate_hz: the logs' sample rate (Hz) when their sidecars declare none
+        (default 125 Hz).
+      progress: show a tqdm progress bar on stderr.
+      resume: continue from ``out_dir/train_state.npz`` when it was saved by a run
+        with the same data and settings (epochs may differ: a longer run continues
+        a shorter one); False starts afresh.
+
+    Returns:
+      A summary dict: out_dir, model_dir, metrics (as in ``metrics.json``),
+      resumed_from_epoch, epochs, wall_s.
+
+    Raises:
+      UsageError: bad paths, logs or settings.
+      SoftforceError: a non-finite training loss (names the epoch), a locked folder.
+    """
+    t_start = time.time()
+    if isinstance(config, dict):
+        from .config import from_dict
+
+        config = from_dict(TrainConfig, config)
+    config.check()
+    if isinstance(data_paths, (str, os.PathLike)):
+        data_paths = [data_paths]
+    data_paths = [Path(p) for p in data_paths]
+    if not data_paths:
+        raise UsageError("run_train needs at least one log (--data CSV [CSV ...])")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UsageError(f"--out {out_dir} exists and is not a folder")
+
+    with _io.OutputLock(out_dir):
+        logs = [read_log(p, sample_rate_hz) for p in data_paths]
+        ds = make_dataset(
+            logs, seed=config.seed, test_fraction=config.test_fraction, val_fraction=config.val_fraction,
+            cutoff_hz=config.cutoff_hz, filter_order=config.filter_order, drop_contact_lost=config.drop_contact_lost,
+        )
+        if not config.scale_target:
+            ds = dataclasses.replace(ds, y_scaler=Scaler(mean=np.zeros(()), scale=np.ones(())))
+        X_tr, y_tr = ds.scaled("train")
+        X_va, y_va = ds.scaled("val")
+        trainer = make_trainer(config, int(y_tr.shape[0]), float(ds.y_scaler.scale))
+        run_chunk = jax.jit(trainer.run, static_argnums=5)
+        fingerprint = _fingerprint(config, data_paths, ds)
+        state_path = out_dir / STATE_FILE
+
+        key = jax.random.key(config.seed)
+        state = trainer.init(key)
+        history = {k: [] for k in HISTORY_KEYS}
+        resumed_from = 0
+        if resume:
+            loaded = _load_state(state_path, state, fingerprint)
+            if loaded is not None and int(loaded[0].epoch) <= config.epochs:
+                state, history = loaded
+                resumed_from = int(state.epoch)
+                check_history(state)
+
+        from tqdm.auto import tqdm
+
+        done = int(state.epoch)
+        with tqdm(total=config.epochs, initial=done, unit="epoch", desc="train", disable=not progress, file=sys.stderr) as bar:
+            while done < config.epochs:
+                n = min(config.chunk_epochs, config.epochs - done)
+                state, hist = run_chunk(state, X_tr, y_tr, X_va, y_va, n)
+                hist = jax.device_get(hist)
+                check_history(state)
+                for k in HISTORY_KEYS:
+                    history[k].extend(np.asarray(hist[k], np.float32).tolist())
+                done = int(state.epoch)
+                _save_state(state_path, state, history, fingerprint)
+                bar.update(n)
+                bar.set_postfix(val_mae_mps=f"{history['val_mae_mps'][-1]:.3g}")
+
+        model = SpongeModel.from_train_state(
+            trainer, state, ds.x_scaler, ds.y_scaler,
+            meta={
+                "sample_rate_hz": ds.sample_rate_hz,
+                "filter": {"type": "butterworth", "cutoff_hz": config.cutoff_hz, "order": config.filter_order, "zero_phase_offline": True},
+                "target_scaled": config.scale_target,
+                "train_config": to_dict(config),
+                "data": [str(p) for p in data_paths],
+            },
+        )
+        metrics = _metrics(model, ds, history, config)
+        model_dir = save_model(out_dir / "model", model, extra={"metrics": metrics})
+        _write_history(out_dir / "history.csv", history)
+        _io.atomic_write_json(out_dir / "metrics.json", metrics)
+        _plots(out_dir, model, ds, history)
+        _io.write_manifest(
+            out_dir,
+            {"train": to_dict(config), "data": [str(p) for p in data_paths], "sample_rate_hz": ds.sample_rate_hz,
+             "resumed_from_epoch": resumed_from},
+            seed=config.seed,
+        )
+    return {
+        "out_dir": str(out_dir),
+        "model_dir": str(model_dir),
+        "metrics": metrics,
+        "resumed_from_epoch": resumed_from,
+        "epochs": config.epochs,
+        "wall_s": time.time() - t_start,
+    }
+
+
+def _errors(model, ds: Dataset, split: str):
+    X, y = ds.split(split)
+    return predict(model, X).astype(np.float64) - y
+
+
+def _metrics(model, ds: Dataset, history: dict, config: TrainConfig) -> dict:
+    out = {}
+    for split in ("train", "val", "test"):
+        e = _errors(model, ds, split)
+        out[f"{split}_mae_mps"] = float(np.mean(np.abs(e)))
+        out[f"{split}_max_abs_error_mps"] = float(np.max(np.abs(e)))
+        out[f"{split}_rmse_mps"] = float(np.sqrt(np.mean(e**2)))
+    X, y = ds.split("test")
+    naive = (X[:, 2] - X[:, 1]) * ds.sample_rate_hz  # the previous velocity as the prediction
+    out.update(
+        {
+            "naive_previous_velocity_test_mae_mps": float(np.mean(np.abs(naive - y))),
+            "target_mae_mps": TARGET_MAE_MPS,
+            "meets_target": bool(out["test_mae_mps"] <= TARGET_MAE_MPS),
+            "velocity_range_mps": [float(ds.y.min()), float(ds.y.max())],
+            "final_train_loss": float(history["train_loss"][-1]),
+            "final_val_loss": float(history["val_loss"][-1]),
+            "epochs": len(history["train_loss"]),
+            "seed": config.seed,
+            **ds.summary(),
+        }
+    )
+    return out
+
+
+def _write_history(path: Path, history: dict) -> None:
+    lines = ["epoch," + ",".join(HISTORY_KEYS)]
+    n = len(history[HISTORY_KEYS[0]])
+    for i in range(n):
+        lines.append(f"{i + 1}," + ",".join(repr(float(history[k][i])) for k in HISTORY_KEYS))
+    _io.atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+# --------------------------------------------------------------------------- plots
+
+
+def _figure(nrows, ncols, size):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols, squeeze=False)
+
+
+def _save(fig, path: Path) -> None:
+    with _io.atomic_savefig(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+
+
+def _plots(out_dir: Path, model, ds: Dataset, history: dict) -> None:
+    tr = ds.trials[0]
+    fig, ax = _figure(2, 1, (9, 5.5))
+    ax[0, 0].plot(tr.t, tr.z_raw * 1e3, lw=0.6, color="0.6", label="raw")
+    ax[0, 0].plot(tr.t, tr.z_filt * 1e3, lw=1.2, label="filtered (0.5 Hz, zero phase)")
+    ax[0, 0].set_ylabel("position z (mm)")
+    ax[0, 0].legend(loc="upper right")
+    ax[0, 0].set_title(f"inputs, trial {tr.trial_id} of {Path(tr.source).name}")
+    ax[1, 0].plot(tr.t, tr.fz_raw, lw=0.6, color="0.6", label="raw")
+    ax[1, 0].plot(tr.t, tr.fz_filt, lw=1.2, label="filtered")
+    ax[1, 0].set_ylabel("force fz (N)")
+    ax[1, 0].set_xlabel("time (s)")
+    _save(fig, out_dir / "inputs_filtered.png")
+
+    xs, ys = ds.scaled("train")
+    fig, ax = _figure(1, 4, (12, 3))
+    for j, (name, col) in enumerate(zip(("force", "z(t-1)", "z(t)", "target v"), (*xs.T, ys))):
+        ax[0, j].hist(col, bins=60, color=f"C{j}")
+        ax[0, j].set_title(f"{name} (scaled)")
+    ax[0, 0].set_ylabel("training samples")
+    _save(fig, out_dir / "features_scaled.png")
+
+    ep = np.arange(1, len(history["train_loss"]) + 1)
+    fig, ax = _figure(1, 2, (11, 4))
+    ax[0, 0].semilogy(ep, history["train_loss"], label="train")
+    ax[0, 0].semilogy(ep, history["val_loss"], label="validation")
+    ax[0, 0].set_xlabel("epoch")
+    ax[0, 0].set_ylabel("log-cosh loss (scaled target)")
+    ax[0, 0].legend()
+    ax[0, 1].semilogy(ep, history["train_mae_mps"], label="train")
+    ax[0, 1].semilogy(ep, history["val_mae_mps"], label="validation")
+    ax[0, 1].axhline(TARGET_MAE_MPS, color="k", ls="--", lw=0.8, label="1e-4 m/s")
+    ax[0, 1].set_xlabel("epoch")
+    ax[0, 1].set_ylabel("MAE (m/s)")
+    ax[0, 1].legend()
+    _save(fig, out_dir / "loss.png")
+
+    fig, ax = _figure(2, 2, (11, 8))
+    for j, split in enumerate(("train", "test")):
+        X, y = ds.split(split)
+        p = predict(model, X)
+        a = ax[0, j]
+        a.plot(y, p, ".", ms=1.5, alpha=0.4)
+        lim = [float(min(y.min(), p.min())), float(max(y.max(), p.max()))]
+        a.plot(lim, lim, "k-", lw=0.8)
+        a.set_title(f"{split}: MAE {np.mean(np.abs(p - y)):.3g} m/s")
+        a.set_xlabel("ground truth v (m/s)")
+        a.set_ylabel("predicted v (m/s)")
+    rows = np.flatnonzero(ds.group == 0)
+    rows = rows[np.argsort(ds.sample[rows])]
+    p = predict(model, ds.X[rows])
+    t = tr.t[ds.sample[rows]]
+    ax[1, 0].plot(t, ds.y[rows] * 1e3, lw=1.0, label="ground truth")
+    ax[1, 0].plot(t, p * 1e3, lw=0.8, ls="--", label="predicted")
+    ax[1, 0].set_xlabel("time (s)")
+    ax[1, 0].set_ylabel("v (mm/s)")
+    ax[1, 0].set_title(f"whole sequence, trial {tr.trial_id}")
+    ax[1, 0].legend()
+    ax[1, 1].plot(t, (p - ds.y[rows]) * 1e3, lw=0.6)
+    ax[1, 1].set_xlabel("time (s)")
+    ax[1, 1].set_ylabel("error (mm/s)")
+    ax[1, 1].set_title("prediction error, whole sequence")
+    _save(fig, out_dir / "predictions.png")
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``softforce train`` options to `parser` (a subcommand's parser)."""
+    d = TrainConfig()
+    parser.add_argument("--data", nargs="+", required=True, metavar="CSV", help="log CSV file(s) (schema: softforce.data)")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (checkpoint, history, metrics, plots)")
+    parser.add_argument("--epochs", type=int, default=None, metavar="N", help=f"epochs (default {d.epochs})")
+    parser.add_argument("--batch-size", type=int, default=None, metavar="B", help=f"minibatch size (default {d.batch_size})")
+    parser.add_argument("--seed", type=int, default=None, metavar="S", help=f"seed of weights, shuffling and split (default {d.seed})")
+    parser.add_argument("--sample-rate", type=float, default=None, metavar="HZ",
+                        help="sample rate of logs without a sidecar sample_rate_hz (default 125)")
+    parser.add_argument("--config", default=None, metavar="FILE", help="TrainConfig as JSON or TOML; flags override it")
+    parser.add_argument("--fresh", action="store_true", help="ignore a saved training state in --out and start again")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def train_main(args: argparse.Namespace) -> int:
+    """Run ``softforce train`` from parsed arguments; prints a summary, returns exit code 0.
+
+    `UsageError` and `SoftforceError` propagate for the command line to map to exit
+    codes 2 and 1.
+    """
+    config = load_config(TrainConfig, args.config) if getattr(args, "config", None) else TrainConfig()
+    overrides = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("seed", args.seed)) if v is not None}
+    config = dataclasses.replace(config, **overrides)
+    summary = run_train(
+        args.data, args.out, config, sample_rate_hz=args.sample_rate,
+        progress=not getattr(args, "no_progress", False), resume=not getattr(args, "fresh", False),
+    )
+    m = summary["metrics"]
+    print(
+        f"trained {m['epochs']} epochs on {m['n_train']} samples ({m['n_samples']} in all) in {summary['wall_s']:.1f} s"
+        + (f", resumed from epoch {summary['resumed_from_epoch']}" if summary["resumed_from_epoch"] else "")
+    )
+    print(f"test MAE {m['test_mae_mps']:.3g} m/s, max abs error {m['test_max_abs_error_mps']:.3g} m/s "
+          f"(target {TARGET_MAE_MPS:g}; previous-velocity baseline {m['naive_previous_velocity_test_mae_mps']:.3g})")
+    print(f"model: {summary['model_dir']}")
+    return 0
+
+
+def _main(argv=None) -> int:  # python -m softforce.train, until the CLI mounts it
+    parser = add_train_arguments(argparse.ArgumentParser(prog="softforce train", description=__doc__.splitlines()[0]))
+    args = parser.parse_args(argv)
+    try:
+        return train_main(args)
+    except (UsageError, SoftforceError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return e.exit_code
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main())
