@@ -84,9 +84,10 @@ class AxisArmParams:
       damping_ns_per_m: servo damping along z (N s/m).
     """
 
-    mass_kg: jax.Array = 20.0
-    stiffness_n_per_m: jax.Array = 3.0e5
-    damping_ns_per_m: jax.Array = 4.0e3
+    # Identified from the MJX plant by `softforce.plants.mjx.identify_axis_arm` (docs/plants.md).
+    mass_kg: jax.Array = 6.76
+    stiffness_n_per_m: jax.Array = 3.43e4
+    damping_ns_per_m: jax.Array = 829.0
 
 
 @struct.dataclass

@@ -373,3 +373,91 @@ def identify_axis_arm(plant: "MJXPlant") -> AxisArmParams:
       >>> round(float(arm.stiffness_n_per_m), -3)   # doctest: +SKIP
     """
     return fit_axis_arm(plant).params
+
+
+# -- the same loop on MuJoCo's C engine (numpy), the reference of the MJX plant --------------------
+
+
+def _np_rotation_error(R, R_ref):
+    E = R_ref @ R.T
+    v = 0.5 * np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+    s = np.sqrt(v @ v + 1e-30)
+    return v * (np.arctan2(s, 0.5 * (np.trace(E) - 1.0)) / s)
+
+
+def _np_sponge(law):
+    """A numpy step of a `HystereticSponge` (exact contact switch only), for the C reference loop."""
+    from ..contact import HystereticSponge
+
+    if not isinstance(law, HystereticSponge) or float(law.smooth_width_m) != 0.0:
+        raise UsageError("the C reference loop supports the exact HystereticSponge only (smooth_width_m = 0)")
+    k_b = np.asarray(law.k_branch_n_per_m, float)
+    tau = np.asarray(law.tau_branch_s, float)
+    k_sum = float(law.k_eq_n_per_m) + k_b.sum()
+
+    def step(q, depth, dt):
+        s_free = (k_b @ q) / k_sum
+        pen = max(depth - s_free, 0.0)
+        surface = s_free + pen
+        return surface + (q - surface) * np.exp(-dt / tau), k_sum * pen
+
+    return step
+
+
+def c_reference_rollout(plant: "MJXPlant", params: PlantParams, v_applied_mps, *, contact: bool = True):
+    """The MJX plant's loop on MuJoCo's C engine, in numpy: the reference for tests and benchmarks.
+
+    Same warm start, contact coupling, velocity interface and step as `MJXPlant` (float64),
+    with ``mujoco.mj_step`` followed by ``mj_kinematics`` + ``mj_comPos`` so the tool tip's
+    position and Jacobian are those of the new state. No latency, sensors or faults: feed it the
+    applied speeds.
+
+    Args:
+      plant: the `MJXPlant` whose MuJoCo model and gains to use.
+      params: `PlantParams` (the contact law must be an exact `HystereticSponge`; preload used).
+      v_applied_mps: applied tool speed per control period (m/s, positive presses), shape (T,).
+      contact: False runs the bare arm (no contact force).
+
+    Returns:
+      dict of numpy arrays (T,): ``depth_m`` after each control period, ``force_n`` of its last substep.
+    """
+    m = plant.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.keyframe("home").id)
+    mujoco.mj_forward(m, d)
+    tip, h = plant.tip_site_id, m.opt.timestep
+    preload = float(params.preload_depth_m)
+    top = d.site_xpos[tip, 2] + preload
+    start_pos, start_mat = d.site_xpos[tip].copy(), d.site_xmat[tip].reshape(3, 3).copy()
+    law = params.contact
+    sponge = _np_sponge(law)
+    q_branch = np.full(np.shape(law.tau_branch_s), max(preload, 0.0))
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jacp, jacr, tip)
+    _, f0 = sponge(q_branch.copy(), preload, h)
+    f0 = f0 if contact else 0.0
+    d.act[:] = d.qpos - jacp.T @ np.array([0.0, 0.0, f0]) / plant.servo_kp
+    lim = ur10.JOINT_VELOCITY_LIMITS_RAD_S
+    kp_pos, kp_rot, lam = plant.hold_gain_pos_per_s, plant.hold_gain_rot_per_s, plant.dls_damping
+    v_applied_mps = np.asarray(v_applied_mps, float)
+    depth_out, force_out = np.zeros(len(v_applied_mps)), np.zeros(len(v_applied_mps))
+    for t, v in enumerate(v_applied_mps):
+        for _ in range(plant.n_substeps):
+            depth = top - d.site_xpos[tip, 2]
+            q_branch, force = sponge(q_branch, depth, h)
+            force = force if contact else 0.0
+            mujoco.mj_jacSite(m, d, jacp, jacr, tip)
+            tip_pos, tip_mat = d.site_xpos[tip], d.site_xmat[tip].reshape(3, 3)
+            v_lin = kp_pos * (start_pos - tip_pos) * np.array([1.0, 1.0, 0.0]) + np.array([0.0, 0.0, -v])
+            w = kp_rot * _np_rotation_error(tip_mat, start_mat)
+            J = np.vstack([jacp, jacr])
+            qdot = J.T @ np.linalg.solve(J @ J.T + lam**2 * np.eye(6), np.concatenate([v_lin, w]))
+            qdot = qdot / max(np.max(np.abs(qdot) / lim), 1.0)
+            d.ctrl[:] = qdot
+            d.qfrc_applied[:] = jacp.T @ np.array([0.0, 0.0, force])
+            mujoco.mj_step(m, d)
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+        depth_out[t] = top - d.site_xpos[tip, 2]
+        force_out[t] = force
+    return {"depth_m": depth_out, "force_n": force_out}
