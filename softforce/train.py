@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import hashlib
 import io
 import json
@@ -122,6 +123,17 @@ def _load_state(path: Path, template, fingerprint: str):
 # --------------------------------------------------------------------------- the job
 
 
+@functools.lru_cache(maxsize=8)
+def _cached_trainer(config: TrainConfig, n_train: int, target_scale_mps: float):
+    trainer = make_trainer(config, n_train, target_scale_mps)
+    return trainer, jax.jit(trainer.run, static_argnums=5)
+
+
+def _trainer(config: TrainConfig, n_train: int, target_scale_mps: float):
+    """The trainer and its jitted chunk runner, reused by runs in one process (epochs do not matter)."""
+    return _cached_trainer(dataclasses.replace(config, epochs=1, chunk_epochs=1), n_train, target_scale_mps)
+
+
 def run_train(
     data_paths: Sequence[str | os.PathLike],
     out_dir: str | os.PathLike,
@@ -130,6 +142,7 @@ def run_train(
     sample_rate_hz: float | None = None,
     progress: bool = True,
     resume: bool = True,
+    plots: bool = True,
 ) -> dict:
     """Train the sponge model on logs and write the checkpoint, history, metrics and plots.
 
@@ -143,6 +156,7 @@ def run_train(
       resume: continue from ``out_dir/train_state.npz`` when it was saved by a run
         with the same data and settings (epochs may differ: a longer run continues
         a shorter one); False starts afresh.
+      plots: write the PNG plots.
 
     Returns:
       A summary dict: out_dir, model_dir, metrics (as in ``metrics.json``),
@@ -177,8 +191,7 @@ def run_train(
             ds = dataclasses.replace(ds, y_scaler=Scaler(mean=np.zeros(()), scale=np.ones(())))
         X_tr, y_tr = ds.scaled("train")
         X_va, y_va = ds.scaled("val")
-        trainer = make_trainer(config, int(y_tr.shape[0]), float(ds.y_scaler.scale))
-        run_chunk = jax.jit(trainer.run, static_argnums=5)
+        trainer, run_chunk = _trainer(config, int(y_tr.shape[0]), float(ds.y_scaler.scale))
         fingerprint = _fingerprint(config, data_paths, ds)
         state_path = out_dir / STATE_FILE
 
@@ -223,7 +236,8 @@ def run_train(
         model_dir = save_model(out_dir / "model", model, extra={"metrics": metrics})
         _write_history(out_dir / "history.csv", history)
         _io.atomic_write_json(out_dir / "metrics.json", metrics)
-        _plots(out_dir, model, ds, history)
+        if plots:
+            _plots(out_dir, model, ds, history)
         _io.write_manifest(
             out_dir,
             {"train": to_dict(config), "data": [str(p) for p in data_paths], "sample_rate_hz": ds.sample_rate_hz,

@@ -1,0 +1,342 @@
+"""The neural model: shapes, training (loss, vmap, determinism, divergence), checkpoints, run_train."""
+
+import argparse
+import json
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from softforce.data import Scaler, make_dataset, synthetic_log
+from softforce.errors import SoftforceError, UsageError
+from softforce.model import (
+    FORMAT_VERSION,
+    NeuralParams,
+    SpongeMLP,
+    SpongeModel,
+    TrainConfig,
+    apply,
+    check_history,
+    feedforward_velocity,
+    load_model,
+    make_train,
+    make_trainer,
+    neural_params_from_state,
+    predict,
+    save_model,
+    shuffle_indices,
+)
+from softforce.train import add_train_arguments, run_train, train_main
+
+
+@pytest.fixture(scope="module")
+def small():
+    """A tiny dataset: 2 trials of 400 samples."""
+    ds = make_dataset(synthetic_log(n_trials=2, n_samples=400, seed=0), seed=0)
+    return ds, ds.scaled("train"), ds.scaled("val")
+
+
+@pytest.fixture(scope="module")
+def log_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("logs") / "run.csv"
+    synthetic_log(n_trials=2, n_samples=300, seed=1).write(path)
+    return path
+
+
+_JITTED = {}
+
+
+def _train_fn(small, epochs, **kw):
+    """make_train for the small dataset, jitted once per setting (compiling dominates these tests)."""
+    ds, (_, ytr), _ = small
+    cache_key = (epochs, tuple(sorted(kw.items())))
+    if cache_key not in _JITTED:
+        train = make_train(TrainConfig(epochs=epochs, batch_size=32, **kw), len(ytr), float(ds.y_scaler.scale))
+        _JITTED[cache_key] = (train, jax.jit(train))
+    return _JITTED[cache_key]
+
+
+def _trained(small, epochs=2, key=0, **kw):
+    _, (Xtr, ytr), (Xva, yva) = small
+    train, jitted = _train_fn(small, epochs, **kw)
+    state, hist = jitted(jax.random.key(key), Xtr, ytr, Xva, yva)
+    return train, state, hist
+
+
+# ----------------------------------------------------------------- network and pure inference
+
+
+def test_mlp_shapes_and_apply_matches_module():
+    m = SpongeMLP(rngs=nnx.Rngs(0))
+    assert [layer.kernel.shape for layer in list(m.hidden) + [m.out]] == [(3, 32), (32, 32), (32, 1)]
+    x = jax.random.normal(jax.random.key(1), (7, 3))
+    assert m(x).shape == (7, 1)
+    xs = Scaler(mean=np.array([1.0, 2e-3, 2e-3]), scale=np.array([5.0, 4e-3, 4e-3]))
+    ys = Scaler(mean=np.array(1e-4), scale=np.array(3e-3))
+    g, s = nnx.split(m)
+    nn = neural_params_from_state(g, s, xs, ys)
+    X = np.array([[3.0, 1e-3, 1.1e-3], [0.0, 0.0, 0.0]])
+    ref = np.asarray(m(jnp.asarray(xs.transform(X), jnp.float32)))[:, 0] * 3e-3 + 1e-4
+    np.testing.assert_allclose(apply(nn, X), ref, rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(predict(SpongeModel(nn), X), ref, rtol=1e-5, atol=1e-9)
+    # the module view of a model holds the same weights
+    model = SpongeModel(nn)
+    np.testing.assert_allclose(model.module()(jnp.ones((1, 3)))[:, 0], m(jnp.ones((1, 3)))[:, 0], rtol=1e-6)
+
+
+def test_feedforward_velocity_scalar_jit_scan_vmap():
+    model = SpongeModel.init(jax.random.key(0))
+    nn = model.params
+    v = feedforward_velocity(nn, 5.0, 1e-3, 1.1e-3)
+    assert v.shape == ()
+    assert float(v) == pytest.approx(float(apply(nn, jnp.array([5.0, 1e-3, 1.1e-3]))), rel=1e-6)
+    f = jnp.linspace(0.0, 10.0, 20)
+    z = jnp.linspace(0.0, 5e-3, 21)
+
+    def body(carry, inp):  # how a controller calls it
+        fk, zp, zk = inp
+        return carry, feedforward_velocity(carry, fk, zp, zk)
+
+    _, vs = jax.jit(lambda p: jax.lax.scan(body, p, (f, z[:-1], z[1:])))(nn)
+    np.testing.assert_allclose(vs, apply(nn, jnp.stack([f, z[:-1], z[1:]], -1)), rtol=1e-5, atol=1e-9)
+    batched = jax.vmap(feedforward_velocity, in_axes=(None, 0, 0, 0))(nn, f, z[:-1], z[1:])
+    np.testing.assert_allclose(batched, vs, rtol=1e-5, atol=1e-9)
+    g = jax.grad(lambda fk: feedforward_velocity(nn, fk, 1e-3, 1e-3))(2.0)
+    assert np.isfinite(g)
+    assert len(jax.tree.leaves(nn)) == 10  # a plain pytree: 3 kernels, 3 biases, 4 scaler arrays
+
+
+def test_predict_rejects_bad_inputs():
+    model = SpongeModel.init(jax.random.key(0))
+    with pytest.raises(UsageError, match=r"shape \(\.\.\., 3\)"):
+        predict(model, np.ones((4, 2)))
+    with pytest.raises(UsageError, match="finite"):
+        predict(model, np.full((2, 3), np.nan))
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 128, 1000, 4099])
+def test_shuffle_indices_is_a_permutation(n):
+    p = np.asarray(shuffle_indices(jax.random.key(3), n))
+    np.testing.assert_array_equal(np.sort(p), np.arange(n))
+    if n > 100:
+        assert not np.array_equal(p, np.asarray(shuffle_indices(jax.random.key(4), n)))
+
+
+# ----------------------------------------------------------------- training
+
+
+def test_loss_decreases_and_history_shapes(small):
+    _, state, hist = _trained(small, epochs=5)
+    check_history(state)
+    assert set(hist) == {"train_loss", "val_loss", "train_mae_mps", "val_mae_mps"}
+    assert all(v.shape == (5,) for v in hist.values())
+    assert hist["train_loss"][-1] < 0.8 * hist["train_loss"][0]
+    assert hist["val_loss"][-1] < hist["val_loss"][0]
+    assert int(state.epoch) == 5 and int(state.diverged_epoch) == -1
+
+
+def test_deterministic_bitwise(small):
+    _, s1, h1 = _trained(small, key=5)
+    _, s2, h2 = _trained(small, key=5)
+    for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s2.params)):
+        np.testing.assert_array_equal(a, b)
+    for k in h1:
+        np.testing.assert_array_equal(h1[k], h2[k])
+
+
+def test_vmap_over_seeds(small):
+    ds, (Xtr, ytr), (Xva, yva) = small
+    train, jitted = _train_fn(small, 2)
+    keys = jax.random.split(jax.random.key(0), 8)
+    states, hist = jax.jit(jax.vmap(train, in_axes=(0, None, None, None, None)))(keys, Xtr, ytr, Xva, yva)
+    assert hist["val_loss"].shape == (8, 2)
+    check_history(states)
+    k0 = jax.tree.leaves(states.params)[0]
+    assert k0.shape[0] == 8 and not np.allclose(k0[0], k0[1])
+    one, h_one = jitted(keys[3], Xtr, ytr, Xva, yva)
+    np.testing.assert_allclose(hist["train_loss"][3], h_one["train_loss"], rtol=1e-4)
+    for a, b in zip(jax.tree.leaves(states.params), jax.tree.leaves(one.params)):
+        np.testing.assert_allclose(a[3], b, rtol=1e-3, atol=1e-5)
+
+
+def test_nonfinite_loss_is_reported_with_epoch(small):
+    _, state, hist = _trained(small, epochs=2, learning_rate=1e38)
+    with pytest.raises(SoftforceError, match=r"non-finite at epoch 1\b"):
+        check_history(state)
+    assert not np.isfinite(hist["train_loss"]).any()
+    assert all(np.all(np.isfinite(p)) for p in jax.tree.leaves(state.params))  # last finite params kept
+
+
+@pytest.mark.parametrize(
+    "field,value",
+    [("epochs", 0), ("batch_size", -1), ("learning_rate", 0.0), ("lr_decay", -1.0), ("b2", 1.0),
+     ("val_fraction", 1.5), ("hidden", ()), ("seed", -3), ("epochs", 2.5), ("scale_target", 1)],
+)
+def test_config_check(field, value):
+    with pytest.raises(UsageError, match=f"TrainConfig.{field}"):
+        TrainConfig(**{field: value}).check()
+
+
+def test_trainer_needs_a_full_batch():
+    with pytest.raises(UsageError, match="fewer than batch_size=128"):
+        make_trainer(TrainConfig(), 100)
+
+
+# ----------------------------------------------------------------- checkpoints
+
+
+def test_checkpoint_round_trip_in_fresh_process(small, tmp_path):
+    ds = small[0]
+    train, state, _ = _trained(small)
+    model = SpongeModel.from_train_state(train.trainer, state, ds.x_scaler, ds.y_scaler, meta={"note": "x"})
+    save_model(tmp_path / "ck", model)
+    X = ds.X[:50]
+    np.save(tmp_path / "X.npy", X)
+    here = predict(model, X)
+    code = textwrap.dedent(
+        f"""
+        import numpy as np
+        from softforce.model import load_model, predict, feedforward_velocity
+        m = load_model({str(tmp_path / 'ck')!r}, hidden=(32, 32))
+        X = np.load({str(tmp_path / 'X.npy')!r})
+        np.save({str(tmp_path / 'out.npy')!r}, predict(m, X))
+        print(m.meta["note"], float(feedforward_velocity(m.params, *X[0])))
+        """
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_array_equal(np.load(tmp_path / "out.npy"), here)
+    note, v0 = r.stdout.split()
+    assert note == "x" and float(v0) == pytest.approx(float(here[0]), rel=1e-6)
+    loaded = load_model(tmp_path / "ck")
+    assert loaded.hidden == (32, 32) and loaded.architecture["activation"] == "softsign"
+
+
+def _saved(tmp_path):
+    d = tmp_path / "ck"
+    save_model(d, SpongeModel.init(jax.random.key(0)))
+    return d
+
+
+def _edit_json(d, fn):
+    doc = json.loads((d / "model.json").read_text())
+    fn(doc)
+    (d / "model.json").write_text(json.dumps(doc))
+
+
+def test_checkpoint_errors(tmp_path):
+    with pytest.raises(UsageError, match="does not exist"):
+        load_model(tmp_path / "none")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(UsageError, match="model.json is missing"):
+        load_model(tmp_path / "empty")
+
+    d = _saved(tmp_path)
+    with pytest.raises(UsageError, match=r"hidden layers \[32, 32\], but \[64, 64\] were expected"):
+        load_model(d, hidden=(64, 64))
+
+    _edit_json(d, lambda doc: doc.update(format_version=FORMAT_VERSION + 1))
+    with pytest.raises(UsageError, match="newer than this softforce reads"):
+        load_model(d)
+
+    d = _saved(tmp_path)
+    _edit_json(d, lambda doc: doc["architecture"].update(activation="relu"))
+    with pytest.raises(UsageError, match="different architecture"):
+        load_model(d)
+
+    d = _saved(tmp_path)
+    _edit_json(d, lambda doc: doc["architecture"].update(hidden=[16, 32]))
+    with pytest.raises(UsageError, match="do not match the architecture"):
+        load_model(d)
+
+    d = _saved(tmp_path)
+    (d / "model.json").write_text("{broken")
+    with pytest.raises(UsageError, match="corrupt"):
+        load_model(d)
+
+    d = _saved(tmp_path)
+    blob = bytearray((d / "model.npz").read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    (d / "model.npz").write_bytes(bytes(blob))
+    with pytest.raises(UsageError, match="checksum"):
+        load_model(d)
+
+    d = _saved(tmp_path)
+    (d / "model.npz").write_bytes(b"not a zip")
+    _edit_json(d, lambda doc: doc.pop("parameters_sha256"))
+    with pytest.raises(UsageError, match="not a readable .npz"):
+        load_model(d)
+
+    d = _saved(tmp_path)
+    (d / "model.npz").unlink()
+    with pytest.raises(UsageError, match="model.npz is missing"):
+        load_model(d)
+
+
+# ----------------------------------------------------------------- run_train end to end
+
+
+def _arrays(d):
+    with np.load(d / "model" / "model.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_run_train_end_to_end_deterministic_and_resumable(log_file, tmp_path):
+    cfg = TrainConfig(epochs=4, batch_size=32, chunk_epochs=2, seed=3)
+    s1 = run_train([log_file], tmp_path / "a", cfg, progress=False)
+    out = tmp_path / "a"
+    for name in ["history.csv", "metrics.json", "manifest.json", "model/model.json", "model/model.npz",
+                 "inputs_filtered.png", "features_scaled.png", "loss.png", "predictions.png", "train_state.npz"]:
+        assert (out / name).is_file(), name
+    assert not list(out.rglob(".*tmp*")) and not (out / ".softforce.lock").exists()
+    lines = (out / "history.csv").read_text().splitlines()
+    assert lines[0] == "epoch,train_loss,val_loss,train_mae_mps,val_mae_mps" and len(lines) == 5
+    metrics = json.loads((out / "metrics.json").read_text())
+    for k in ("test_mae_mps", "test_max_abs_error_mps", "n_samples", "n_train", "n_test"):
+        assert k in metrics
+    assert s1["metrics"]["test_mae_mps"] == metrics["test_mae_mps"] and s1["resumed_from_epoch"] == 0
+    model = load_model(out / "model")
+    X = np.array([[2.0, 1e-3, 1.2e-3]])
+    assert np.isfinite(predict(model, X)).all()
+
+    # same seed -> bitwise identical; a shorter run continued to 4 epochs -> the same again
+    run_train([log_file], tmp_path / "b", cfg, progress=False, plots=False)
+    run_train([log_file], tmp_path / "c", TrainConfig(epochs=2, batch_size=32, chunk_epochs=2, seed=3), progress=False, plots=False)
+    s3 = run_train([log_file], tmp_path / "c", cfg, progress=False, plots=False)
+    assert s3["resumed_from_epoch"] == 2
+    a = _arrays(tmp_path / "a")
+    for other in ("b", "c"):
+        b = _arrays(tmp_path / other)
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k])
+        assert (tmp_path / other / "history.csv").read_text() == (out / "history.csv").read_text()
+
+
+def test_train_main_and_errors(log_file, tmp_path, capsys):
+    parser = add_train_arguments(argparse.ArgumentParser())
+    args = parser.parse_args(["--data", str(log_file), "--out", str(tmp_path / "o"), "--epochs", "1",
+                              "--batch-size", "64", "--seed", "1", "--no-progress"])
+    assert train_main(args) == 0
+    assert "test MAE" in capsys.readouterr().out
+    bad = parser.parse_args(["--data", str(log_file), "--out", str(tmp_path / "o2"), "--epochs", "0"])
+    with pytest.raises(UsageError, match="TrainConfig.epochs"):
+        train_main(bad)
+    with pytest.raises(UsageError, match="cannot read log"):
+        run_train([tmp_path / "missing.csv"], tmp_path / "o3", TrainConfig(epochs=1), progress=False)
+    with pytest.raises(SoftforceError, match="non-finite at epoch 1"):
+        run_train([log_file], tmp_path / "o4", TrainConfig(epochs=2, batch_size=64, learning_rate=1e38), progress=False)
+    assert not (tmp_path / "o4" / "model").exists()
+
+
+@pytest.mark.slow
+def test_quality_target_on_synthetic_study_sized_data(tmp_path):
+    """300 epochs on ~60,000 synthetic samples: held-out test MAE <= 1e-4 m/s (about 20 s)."""
+    path = tmp_path / "study.csv"
+    synthetic_log(seed=0).write(path)
+    s = run_train([path], tmp_path / "out", TrainConfig(), progress=False)
+    assert s["metrics"]["test_mae_mps"] <= 1.0e-4, s["metrics"]
