@@ -18,6 +18,7 @@ finished stages):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -177,8 +178,7 @@ def _scores(trace, status, shape: str):
         "failed": np.asarray(status) != 0,
     }
     if shape == "step":
-        onsets = tr.study_step_onsets(n_samples=f.shape[-1])
-        sm = jax.vmap(lambda ff, rr: metrics_lib.step_metrics(ff, rr, onsets))(f.reshape(-1, f.shape[-1]), r.reshape(-1, r.shape[-1]))
+        sm = _step_metrics_fn(f.shape[-1])(f.reshape(-1, f.shape[-1]), r.reshape(-1, r.shape[-1]))
         lead = f.shape[:-1]
         out["transition_samples"] = np.asarray(sm.transition_samples).reshape(lead + (-1,))
         out["transition_mean"] = np.asarray(sm.transition_mean).reshape(lead)
@@ -186,32 +186,65 @@ def _scores(trace, status, shape: str):
     return out
 
 
-def run_fixed(plant, pparams, name, kp, ki, ff, ref, keys):
-    """Rollouts of a fixed-gain controller: candidates (C,) x seeds (S,) -> traces (C, S, T)."""
+@functools.lru_cache(maxsize=None)
+def _fixed_fn(plant, name):
     ctrl = _controller(name)
+    pp = plant.default_params()
 
-    def one(kp_, ki_, key):
-        out = rollout(plant, pparams, ctrl, _fixed_params(name, kp_, ki_, ff), key, force_ref=ref)
+    def one(kp_, ki_, ff, ref, key):
+        out = rollout(plant, pp, ctrl, _fixed_params(name, kp_, ki_, ff), key, force_ref=ref)
         return out.trace, out.status
 
-    f = jax.vmap(jax.vmap(one, in_axes=(None, None, 0)), in_axes=(0, 0, None))
-    return jax.jit(f)(jnp.asarray(kp), jnp.asarray(ki), keys)
+    f = jax.vmap(jax.vmap(one, in_axes=(None, None, None, None, 0)), in_axes=(0, 0, None, None, None))
+    return jax.jit(f)
 
 
-def run_ac(plant, pparams, shape, cands, train_ref, eval_ref, n_train, keys):
-    """Actor-critic: n_train episodes on train_ref, then one on eval_ref (learning on); last-trial traces (C, S, T)."""
+@functools.lru_cache(maxsize=None)
+def _ac_fn(plant, shape, n_train):
     ctrl = ActorCriticController()
-    stack = lambda *rs: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *rs)  # noqa: E731
-    refs = stack(*([train_ref] * n_train + [eval_ref]))
+    pp = plant.default_params()
 
-    def one(c, key):
-        out = rollout_trials(plant, pparams, ctrl, _ac_params(shape, c), key, force_refs=refs)
+    def one(c, train_ref, eval_ref, key):
+        refs = jax.tree_util.tree_map(lambda a, b: jnp.stack([a] * n_train + [b]), train_ref, eval_ref)
+        out = rollout_trials(plant, pp, ctrl, _ac_params(shape, c), key, force_refs=refs)
         last = jax.tree_util.tree_map(lambda x: x[-1], out.trace)
-        return last, out.status[-1] | jnp.bitwise_or.reduce(out.status)
+        return last, jnp.bitwise_or.reduce(out.status)
 
-    f = jax.vmap(jax.vmap(one, in_axes=(None, 0)), in_axes=(0, None))
-    cj = {k: jnp.asarray(v) for k, v in cands.items()}
-    return jax.jit(f)(cj, keys)
+    f = jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0)), in_axes=(0, None, None, None))
+    return jax.jit(f)
+
+
+@functools.lru_cache(maxsize=None)
+def _plant(name):
+    return make_plant(name)
+
+
+@functools.lru_cache(maxsize=None)
+def _step_metrics_fn(n_samples):
+    onsets = tr.study_step_onsets(n_samples=n_samples)
+    return jax.jit(jax.vmap(lambda ff, rr: metrics_lib.step_metrics(ff, rr, onsets)))
+
+
+def pparams_of(plant):
+    """The plant parameters used by the reproduction (the plant's defaults)."""
+    if id(plant) not in _PPARAMS:
+        _PPARAMS[id(plant)] = plant.default_params()
+    return _PPARAMS[id(plant)]
+
+
+def run_fixed(plant, name, kp, ki, ff, ref, keys):
+    """Rollouts of a fixed-gain controller: candidates (C,) x seeds (S,) -> traces (C, S, T).
+
+    One compiled function per (plant, controller), shared by every search and evaluation.
+    """
+    ff = ff if name in ("P+FF", "PI+FF") else None
+    return _fixed_fn(plant, name)(jnp.asarray(kp, float), jnp.asarray(ki, float), ff, ref, keys)
+
+
+def run_ac(plant, shape, cands, train_ref, eval_ref, n_train, keys):
+    """Actor-critic: n_train episodes on train_ref, then one on eval_ref (learning on); last-trial traces (C, S, T)."""
+    cj = {k: jnp.asarray(v, float) for k, v in cands.items() if k in AC_RANGES}
+    return _ac_fn(plant, shape, n_train)(cj, train_ref, eval_ref, keys)
 
 
 def _cost(scores):
@@ -294,13 +327,14 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
         from .model import TrainConfig
         from .train import run_train
 
-        summary = run_train([data_path], out / "model", TrainConfig(epochs=cfg.epochs, seed=cfg.seed))
-        finish("train", {"test_mae": float(summary["test_mae_mps"]), "test_max_abs_error": float(summary["test_max_abs_error_mps"])})
+        summary = run_train([data_path], out / "train", TrainConfig(epochs=cfg.epochs, seed=cfg.seed), progress=progress)
+        m = summary["metrics"]
+        finish("train", {"test_mae": float(m["test_mae_mps"]), "test_max_abs_error": float(m["test_max_abs_error_mps"]),
+                         "model_dir": str(Path(summary["model_dir"]).resolve().relative_to(out.resolve()))})
     model_info = stages.load("train")
-    ff = _load_ff(out / "model")
+    ff = _load_ff(out / model_info["model_dir"])
 
-    tune_plant = make_plant(cfg.tune_plant)
-    tune_pp = tune_plant.default_params()
+    tune_plant = _plant(cfg.tune_plant)
     key = jax.random.key(cfg.seed)
     k_tune, k_eval = jax.random.split(key)
     tune_keys = jax.random.split(k_tune, cfg.tune_seeds)
@@ -311,7 +345,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
         jobs = [(n, s) for n in ("P", "PI", "P+FF", "PI+FF") for s in SHAPES]
         for name, shape in (tqdm(jobs, desc="tune", unit="search") if progress else jobs):
             c = gain_candidates(name, cfg.n_candidates)
-            trace, status = run_fixed(tune_plant, tune_pp, name, c["kp"], c["ki"], ff, _reference(shape, "old"), tune_keys)
+            trace, status = run_fixed(tune_plant, name, c["kp"], c["ki"], ff, _reference(shape, "old"), tune_keys)
             cost = _cost(_scores(trace, status, shape))
             i = int(np.argmin(cost))
             best[f"{name}/{shape}"] = {"kp_mps_per_n": float(c["kp"][i]), "ki_mps_per_ns": float(c["ki"][i]),
@@ -325,7 +359,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
         for shape in (tqdm(SHAPES, desc="tune AC", unit="search") if progress else SHAPES):
             c = ac_candidates(cfg.n_candidates, cfg.seed + (0 if shape == "sinusoid" else 1))
             ref = _reference(shape, "old")
-            trace, status = run_ac(tune_plant, tune_pp, shape, c, ref, ref, cfg.ac_train_trials, tune_keys)
+            trace, status = run_ac(tune_plant, shape, c, ref, ref, cfg.ac_train_trials, tune_keys)
             cost = _cost(_scores(trace, status, shape))
             i = int(np.argmin(cost))
             best[shape] = {k: float(v[i]) for k, v in c.items()} | {"cost": float(cost[i]), "candidates": int(len(cost))}
@@ -333,8 +367,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     ac_best = stages.load("tune_ac")
 
     # 5. evaluate on held-out seeds
-    eval_plant = make_plant(cfg.eval_plant)
-    eval_pp = eval_plant.default_params()
+    eval_plant = _plant(cfg.eval_plant)
     eval_keys = jax.random.split(jax.random.fold_in(k_eval, 1), cfg.eval_seeds)
     traces_path = out / "stages" / "traces.npz"
     if stage("evaluate"):
@@ -344,10 +377,10 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
             ref = _reference(shape, which)
             if name == "AC":
                 c = {k: np.asarray([v]) for k, v in ac_best[shape].items() if k in AC_RANGES}
-                trace, status = run_ac(eval_plant, eval_pp, shape, c, _reference(shape, "old"), ref, cfg.ac_train_trials, eval_keys)
+                trace, status = run_ac(eval_plant, shape, c, _reference(shape, "old"), ref, cfg.ac_train_trials, eval_keys)
             else:
                 g = gains[f"{name}/{shape}"]
-                trace, status = run_fixed(eval_plant, eval_pp, name, [g["kp_mps_per_n"]], [g["ki_mps_per_ns"]], ff, ref, eval_keys)
+                trace, status = run_fixed(eval_plant, name, [g["kp_mps_per_n"]], [g["ki_mps_per_ns"]], ff, ref, eval_keys)
             sc = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], _scores(trace, status, shape))
             entry = {"mse": float(sc["mse"].mean()), "mse_std": float(sc["mse"].std()),
                      "contact_losses": int(sc["contact_losses"].sum()), "failed_trials": int(sc["failed"].sum()),
