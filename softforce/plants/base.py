@@ -271,7 +271,7 @@ class Plant:
 
         buf = state.cmd_buffer.at[t % MAX_LATENCY_STEPS].set(jnp.asarray(v_cmd_mps, dtype=state.cmd_buffer.dtype))
         late = params.latency_steps + (jax.random.uniform(k_jit) < faults.latency_jitter_prob).astype(jnp.int32)
-        late = jnp.minimum(jnp.minimum(late, MAX_LATENCY_STEPS - 1), t)
+        late = jnp.minimum(late, MAX_LATENCY_STEPS - 1)  # slots not yet written hold 0: no command yet
         v_applied = buf[(t - late) % MAX_LATENCY_STEPS]
 
         law = _tree_where((faults.swap_step >= 0) & (t >= faults.swap_step), _scaled_law(params.contact, faults.swap_stiffness_factor), params.contact)
