@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
+import functools
 import time
 from pathlib import Path
 
@@ -259,6 +259,24 @@ def _batch_value_and_grad(cost):
     return jax.jit(jax.value_and_grad(batch_cost))
 
 
+# Compiled functions are cached per (config, plant) so that a benchmark or a report reuses them
+# (a plant is a static object compared by identity; None is the default AxisPlant).
+@functools.lru_cache(maxsize=16)
+def _value_and_grad_fn(cfg: TuneConfig, plant=None):
+    return _batch_value_and_grad(make_cost(cfg, plant=plant, smooth=True))
+
+
+@functools.lru_cache(maxsize=16)
+def _forward_fn(cfg: TuneConfig, plant=None):
+    cost = make_cost(cfg, plant=plant, smooth=True)
+    return jax.jit(lambda th, ks: jnp.mean(jax.vmap(cost, in_axes=(None, 0))(th, ks)))
+
+
+@functools.lru_cache(maxsize=16)
+def _per_seed_grad_fn(cfg: TuneConfig, plant=None):
+    return jax.jit(jax.vmap(jax.value_and_grad(make_cost(cfg, plant=plant, smooth=True)), in_axes=(None, 0)))
+
+
 def _optimizer(cfg: TuneConfig):
     import optax
 
@@ -285,7 +303,7 @@ def tune(cfg: TuneConfig = TuneConfig(), *, plant=None, ff=None, progress: bool 
     import optax
     from tqdm import tqdm
 
-    vg = _batch_value_and_grad(make_cost(cfg, plant=plant, ff=ff, smooth=True))
+    vg = _value_and_grad_fn(cfg, plant) if ff is None else _batch_value_and_grad(make_cost(cfg, plant=plant, ff=ff))
     opt = _optimizer(cfg)
     theta = initial_theta(cfg, with_ff=ff is not None)
     state = opt.init(theta)
@@ -303,7 +321,7 @@ def tune(cfg: TuneConfig = TuneConfig(), *, plant=None, ff=None, progress: bool 
     t0 = time.perf_counter()
     for i in tqdm(range(cfg.iterations), desc="tune", unit="step", disable=not progress):
         value, grad = vg(theta, keys(i))
-        gnorm = float(optax.global_norm(grad))
+        gnorm = float(optax.tree.norm(grad))
         bad = not np.isfinite(gnorm)
         if bad:
             grad = jax.tree_util.tree_map(jnp.zeros_like, grad)
@@ -337,6 +355,17 @@ def tune(cfg: TuneConfig = TuneConfig(), *, plant=None, ff=None, progress: bool 
 
 def _eval_fn(cfg: TuneConfig, plant=None, ff=None, safety: SafetyLimits = SafetyLimits()):
     """jit fn(kp (C,), ki (C,), ff_scale (C,), keys (S,)) -> (mse, status), (C, S); exact sponge."""
+    if ff is None and safety == SafetyLimits():
+        return _cached_eval_fn(cfg, plant)
+    return _make_eval_fn(cfg, plant, ff, safety)
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_eval_fn(cfg: TuneConfig, plant=None):
+    return _make_eval_fn(cfg, plant, None, SafetyLimits())
+
+
+def _make_eval_fn(cfg: TuneConfig, plant, ff, safety: SafetyLimits):
     from .plants import AxisPlant
 
     plant = AxisPlant() if plant is None else plant
@@ -356,21 +385,24 @@ def _costs(mse, status):
     return np.where((status != 0) | ~np.isfinite(mse), FAILED_COST, mse)
 
 
-def evaluate(cfg: TuneConfig, gains: dict, keys, *, plant=None, ff=None) -> np.ndarray:
+def evaluate(cfg: TuneConfig, gains, keys, *, plant=None, ff=None) -> np.ndarray:
     """Per-seed cost (N^2) of fixed gains on the exact sponge with the configured sensors.
 
     Args:
       cfg: the `TuneConfig` (reference, horizon, sensors, controller).
-      gains: ``{"kp_mps_per_n", "ki_mps_per_ns"[, "ff_scale"]}``.
-      keys: PRNG keys, shape (S,).
+      gains: ``{"kp_mps_per_n", "ki_mps_per_ns"[, "ff_scale"]}``, or a list of them
+        (evaluated in one call).
+      keys: PRNG keys, shape (S,); every gain setting sees the same keys.
 
     Returns:
-      (S,) MSE per seed; a failed rollout counts `FAILED_COST`.
+      (S,) MSE per seed, or (len(gains), S) for a list; a failed rollout counts `FAILED_COST`.
     """
-    fn = _eval_fn(cfg, plant, ff)
-    one = lambda k: jnp.asarray([float(gains.get(k, 0.0))])  # noqa: E731
-    mse, status = fn(one("kp_mps_per_n"), one("ki_mps_per_ns"), jnp.asarray([float(gains.get("ff_scale", 1.0))]), keys)
-    return _costs(mse, status)[0]
+    many = isinstance(gains, (list, tuple))
+    rows = list(gains) if many else [gains]
+    col = lambda k, d: jnp.asarray([float(g.get(k, d)) for g in rows])  # noqa: E731
+    mse, status = _eval_fn(cfg, plant, ff)(col("kp_mps_per_n", 0.0), col("ki_mps_per_ns", 0.0), col("ff_scale", 1.0), keys)
+    costs = _costs(mse, status)
+    return costs if many else costs[0]
 
 
 def grid_search(cfg: TuneConfig, side: int = 32, n_seeds: int = 8, *, seed: int = 1, chunk: int = 1024, plant=None) -> dict:
@@ -421,10 +453,13 @@ def gradient_statistics(cfg: TuneConfig, theta: dict, n_seeds: int = 16, *, seed
       per parameter name: ``{"mean", "std", "snr"}`` (snr = |mean| / std; d cost / d log gain,
       N^2 per unit log), plus ``"cost_mean"``, ``"cost_std"`` (N^2) and ``"n_seeds"``.
     """
-    cost = make_cost(cfg, plant=plant, ff=ff, smooth=True)
+    if ff is None:
+        fn = _per_seed_grad_fn(cfg, plant)
+    else:
+        fn = jax.jit(jax.vmap(jax.value_and_grad(make_cost(cfg, plant=plant, ff=ff)), in_axes=(None, 0)))
     theta = {k: jnp.asarray(v, dtype=float) for k, v in theta.items()}
     keys = jax.random.split(jax.random.key(seed), n_seeds)
-    v, g = jax.jit(jax.vmap(jax.value_and_grad(cost), in_axes=(None, 0)))(theta, keys)
+    v, g = fn(theta, keys)
     out = {}
     for k, gk in g.items():
         gk = np.asarray(gk, float)
@@ -441,11 +476,9 @@ def measure_gradient_cost(cfg: TuneConfig, *, repeats: int = 5, plant=None) -> d
       ``{"forward_s", "gradient_s", "ratio"}``: seconds per call (best of `repeats`) and
       gradient / forward, the measured rollouts a gradient of one rollout costs.
     """
-    cost = make_cost(cfg, plant=plant, smooth=True)
     theta = initial_theta(cfg)
     keys = jax.random.split(jax.random.key(0), cfg.batch)
-    fwd = jax.jit(lambda th, ks: jnp.mean(jax.vmap(cost, in_axes=(None, 0))(th, ks)))
-    vg = _batch_value_and_grad(cost)
+    fwd, vg = _forward_fn(cfg, plant), _value_and_grad_fn(cfg, plant)
 
     def best(f):
         jax.block_until_ready(f(theta, keys))
@@ -499,10 +532,9 @@ def benchmark(
     log(f"tune: {cfg.iterations} steps x {cfg.batch} rollouts = {res.rollouts} rollouts counted in {res.wall_s:.1f} s "
         f"(+{res.compile_s:.1f} s compile); kp={res.gains['kp_mps_per_n']:.3g}, ki={res.gains['ki_mps_per_ns']:.3g}")
     keys = jax.random.split(jax.random.key(10_000 + cfg.seed), eval_seeds)
-    g_eval = evaluate(cfg, grid, keys, plant=plant)
-    t_eval = evaluate(cfg, res.gains, keys, plant=plant)
     grid_keys = jax.random.split(jax.random.key(1), grid_seeds)
-    t_on_grid_seeds = evaluate(cfg, res.gains, grid_keys, plant=plant)
+    both = evaluate(cfg, [grid, res.gains], jnp.concatenate([keys, grid_keys]), plant=plant)
+    g_eval, t_eval, t_on_grid_seeds = both[0, :eval_seeds], both[1, :eval_seeds], both[1, eval_seeds:]
     gc = measure_gradient_cost(cfg, plant=plant)
     out = {
         "grid": grid | {"heldout_cost": float(g_eval.mean()), "heldout_cost_sem": float(g_eval.std(ddof=1) / np.sqrt(eval_seeds))},

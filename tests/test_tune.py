@@ -1,0 +1,118 @@
+"""Gradient tuning: float64 finite differences through the closed loop, descent, statistics, CLI, benchmark."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from softforce import cli
+from softforce.errors import UsageError
+from softforce.tune import (
+    TuneConfig,
+    benchmark,
+    gradient_statistics,
+    initial_theta,
+    make_cost,
+    tune,
+)
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        TuneConfig(controller="PI", sensors="ideal", n_steps=150, init_kp=2e-3, init_ki=2e-2),
+        TuneConfig(controller="P", sensors="ideal", n_steps=150, init_kp=3e-3),
+        TuneConfig(controller="PI", sensors="ideal", n_steps=150, init_kp=1e-3, init_ki=1e-2, stiffness_range=(0.5, 2.0)),
+    ],
+    ids=["PI", "P", "PI-robust"],
+)
+def test_gradient_matches_float64_finite_differences(cfg):
+    with jax.enable_x64(True):
+        cost = make_cost(cfg)
+        theta = {k: jnp.asarray(v, jnp.float64) for k, v in initial_theta(cfg).items()}
+        key = jax.random.key(3)
+        f = jax.jit(cost)
+        g = jax.jit(jax.grad(cost))(theta, key)
+        assert g["log_kp"].dtype == jnp.float64
+        h = 1e-5
+        for name in theta:
+            up = dict(theta, **{name: theta[name] + h})
+            dn = dict(theta, **{name: theta[name] - h})
+            fd = (float(f(up, key)) - float(f(dn, key))) / (2 * h)
+            assert abs(float(g[name])) > 1e-6
+            np.testing.assert_allclose(float(g[name]), fd, rtol=1e-5, err_msg=name)
+
+
+def test_adam_lowers_the_cost():
+    cfg = TuneConfig(sensors="ideal", n_steps=400, iterations=20, batch=1)
+    res = tune(cfg)
+    c = res.history["cost"]
+    assert c[-1] < 0.3 * c[0]
+    assert res.gains["kp_mps_per_n"] > cfg.init_kp and res.gains["ki_mps_per_ns"] > cfg.init_ki
+    assert res.rollouts == 20 * 1 * 3 and res.skipped_steps == 0
+
+
+def test_gradient_statistics_over_seeds():
+    cfg = TuneConfig(sensors="noisy", n_steps=300)
+    s = gradient_statistics(cfg, initial_theta(cfg), n_seeds=4)
+    assert s["n_seeds"] == 4 and np.isfinite(s["cost_mean"])
+    for k in ("log_kp", "log_ki"):
+        assert np.isfinite(s[k]["mean"]) and s[k]["std"] > 0 and s[k]["snr"] > 0
+
+
+def test_feedforward_scale_gets_a_gradient():
+    from softforce import model, signal
+
+    m = model.SpongeModel.init(jax.random.key(0), hidden=(8,))
+    neural = m.params.replace(y_scale=jnp.asarray(1e-4))  # keep the untrained output inside the speed clamp
+    ff = {"neural": neural, "filter": signal.butterworth_coeffs(0.5, 125.0, 2)}
+    cfg = TuneConfig(sensors="ideal", n_steps=400, iterations=2, batch=1)
+    g = jax.jit(jax.grad(make_cost(cfg, ff=ff)))(initial_theta(cfg, with_ff=True), jax.random.key(0))
+    assert set(g) == {"log_kp", "log_ki", "log_ff_scale"}
+    assert np.isfinite(float(g["log_ff_scale"])) and float(g["log_ff_scale"]) != 0.0
+
+
+def test_cli_tune_writes_report(tmp_path, capsys):
+    out = tmp_path / "t"
+    rc = cli.main(["tune", "--out", str(out), "--steps", "100", "--iterations", "3", "--batch", "1",
+                   "--gradient-seeds", "2", "--stiffness-range", "0.8,1.25"])
+    assert rc == 0
+    doc = json.loads((out / "tuned.json").read_text())
+    assert set(doc["gains"]) == {"kp_mps_per_n", "ki_mps_per_ns"} and doc["rollouts"] == 9
+    assert doc["gradient_statistics"]["tuned"]["n_seeds"] == 2
+    assert (out / "history.png").exists() and (out / "manifest.json").exists()
+    assert "tuned PI" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"controller": "PID"}, "controller must be one of P, PI"),
+        ({"sensors": "perfect"}, "sensors must be one of noisy, ideal"),
+        ({"reference": "ramp/old"}, "unknown reference 'ramp/old'"),
+        ({"stiffness_range": (2.0, 1.0)}, "low <= high"),
+        ({"batch": 0}, "batch must be an integer >= 1"),
+    ],
+)
+def test_bad_config(kwargs, match):
+    with pytest.raises(UsageError, match=match):
+        TuneConfig(**kwargs)
+
+
+def test_benchmark_small_and_budget_check():
+    cfg = TuneConfig(sensors="ideal", n_steps=200, iterations=2, batch=1)
+    with pytest.raises(UsageError, match="more than 0.1 of the grid's 16"):
+        benchmark(cfg, grid_side=4, grid_seeds=1, log=lambda *_: None)
+    out = benchmark(cfg, grid_side=4, grid_seeds=1, eval_seeds=2, budget_fraction=1.0, log=lambda *_: None)
+    assert out["grid"]["rollouts"] == 16 and out["tuned"]["rollouts"] == 6 and out["budget_ok"]
+    assert np.isfinite(out["grid"]["heldout_cost"]) and np.isfinite(out["tuned"]["heldout_cost"])
+    assert out["gradient_cost"]["ratio"] > 0
+
+
+@pytest.mark.slow
+def test_benchmark_paper_grid_beaten_at_a_tenth_of_the_rollouts():
+    out = benchmark(TuneConfig(), log=print)
+    assert out["budget_ok"] and out["rollout_fraction"] <= 0.1
+    assert out["tuned_beats_grid"], out
