@@ -1,0 +1,548 @@
+"""Identification of the contact model's physical parameters from a log, by gradient descent.
+
+`softforce identify --data LOG.csv --out DIR` fits a contact law of `softforce.contact` to a
+log (`softforce.data.read_log`) through `softforce.contact.simulate_indentation`:
+
+* depth (m, positive into the undeformed sponge) = ``d0 + z``, with ``z`` the log's tool
+  position (zeroed at trial start, positive into the sponge) and ``d0`` the preload depth
+  at trial start, unknown: fitted (``preload="fit"``), or read from the log's sidecar
+  (``preload_depth_m`` or ``rest_depth_m``; ``preload="sidecar"``), or given;
+* each trial starts with the sponge relaxed at ``d0`` (``initial_depth_m=d0``), so the
+  model's force at the first sample is the preload force ``F0``; the log's force is zeroed
+  there, hence the model of the log is ``fz = F(d0 + z) - F0`` (force = fz + preload force).
+
+The loss is the mean squared force residual (N^2) over the fitted samples. Parameters are
+optimised in log space (every stiffness, time constant, damping and ``d0``); the
+Hunt-Crossley law ``F = k x^n (1 + d x')`` is parametrised by its force at 5 mm,
+``F_5mm = k (5 mm)^n``, and its exponent ``n = 1 + 2 sigmoid(u)`` in (1, 3), since ``k``
+and ``n`` are strongly coupled. Optimisation is optax Adam (a robust start) then optax
+L-BFGS with its zoom line search (fast convergence on this smooth least-squares problem);
+the best finite iterate is kept. The exact contact law (no smoothing) is fitted.
+
+The last ``holdout_fraction`` of every trial is held out: the model is simulated through it
+(an open-loop prediction from the position alone) but it is not fitted; the report gives
+the force RMSE there against the initial guess's.
+
+``d0`` is identifiable only if the log shows something that depends on it: for the
+hysteretic and Kelvin-Voigt laws (linear in depth while in contact) that is contact loss,
+where the zeroed force floors at ``-F0``; for Hunt-Crossley also the curvature. Without
+contact loss take ``d0`` from the sidecar (``--preload sidecar``) or give it.
+
+Outputs in ``DIR``: ``params.json`` (the fitted law, physical units), ``report.json``
+(RMSEs, loss history, errors against the sidecar's sponge when the log declares one),
+``fit.png`` and ``manifest.json``.
+
+Examples:
+  >>> from softforce.contact import default_sponge
+  >>> log = simulated_log(default_sponge(), n_trials=1, n_samples=300, seed=0)
+  >>> res = identify(log, IdentifyConfig(adam_steps=5, lbfgs_steps=5))
+  >>> sorted(res.params)
+  ['k_branch_n_per_m', 'k_eq_n_per_m', 'preload_depth_m', 'tau_branch_s']
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import contact
+from ._io import OutputLock, atomic_savefig, atomic_write_json, write_manifest
+from .config import to_dict
+from .errors import SoftforceError, UsageError, check_range
+
+__all__ = [
+    "LAWS",
+    "PRELOAD_MODES",
+    "IdentifyConfig",
+    "IdentifyResult",
+    "initial_params",
+    "law_of",
+    "predict_force",
+    "identify",
+    "simulated_log",
+    "add_arguments",
+    "main",
+]
+
+LAWS = ("hysteretic", "kelvin_voigt", "hunt_crossley")
+PRELOAD_MODES = ("auto", "fit", "sidecar")
+_SIDECAR_PRELOAD_KEYS = ("preload_depth_m", "rest_depth_m")
+_HC_REF_DEPTH_M = 0.005
+DEFAULT_PRELOAD_DEPTH_M = 0.006
+"""Starting guess of the preload depth (m), the plant's default."""
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentifyConfig:
+    """Settings of `identify`.
+
+    Attributes:
+      law: ``"hysteretic"`` (`HystereticSponge`), ``"kelvin_voigt"`` or ``"hunt_crossley"``.
+      n_branches: Maxwell branches of the hysteretic sponge (>= 1).
+      preload: ``"fit"`` the preload depth, take it from the ``"sidecar"``, or ``"auto"``
+        (the sidecar's when it declares one, else fit). Ignored when `preload_depth_m` is given.
+      preload_depth_m: a known preload depth (m), or None.
+      holdout_fraction: fraction of each trial, at its end, held out of the fit, in [0, 0.9].
+      adam_steps: Adam steps before L-BFGS (>= 0).
+      adam_lr: Adam's step in log-parameter units.
+      lbfgs_steps: L-BFGS iterations (>= 0).
+    """
+
+    law: str = "hysteretic"
+    n_branches: int = 3
+    preload: str = "auto"
+    preload_depth_m: float | None = None
+    holdout_fraction: float = 0.2
+    adam_steps: int = 300
+    adam_lr: float = 0.05
+    lbfgs_steps: int = 300
+
+    def __post_init__(self):
+        if self.law not in LAWS:
+            raise UsageError(f"law must be one of {', '.join(LAWS)} (got {self.law!r})")
+        if self.preload not in PRELOAD_MODES:
+            raise UsageError(f"preload must be one of {', '.join(PRELOAD_MODES)} (got {self.preload!r})")
+        for name, low in (("n_branches", 1), ("adam_steps", 0), ("lbfgs_steps", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+                raise UsageError(f"IdentifyConfig.{name} must be an integer >= {low} (got {v!r})")
+        if self.adam_steps + self.lbfgs_steps < 1:
+            raise UsageError("IdentifyConfig needs adam_steps + lbfgs_steps >= 1")
+        if self.preload_depth_m is not None:
+            check_range("IdentifyConfig.preload_depth_m", self.preload_depth_m, 0.0, 0.05, low_inclusive=False)
+        check_range("IdentifyConfig.holdout_fraction", self.holdout_fraction, 0.0, 0.9)
+        check_range("IdentifyConfig.adam_lr", self.adam_lr, 0.0, 1.0, low_inclusive=False)
+
+
+@dataclasses.dataclass(frozen=True)
+class IdentifyResult:
+    """What `identify` returns.
+
+    Attributes:
+      law: the fitted contact law (a `softforce.contact` pytree).
+      params: physical parameters (floats or lists): the law's fields and ``preload_depth_m``.
+      preload_source: ``"fit"``, ``"sidecar"`` or ``"given"``.
+      rmse_fit_n, rmse_holdout_n: force RMSE (N) of the fitted model on the fitted and the
+        held-out samples (NaN without a hold-out).
+      initial_rmse_fit_n, initial_rmse_holdout_n: the same for the starting guess.
+      loss_history: loss (N^2) per optimiser step (Adam, then L-BFGS).
+      wall_s: fitting time (s), compilation included.
+      n_fit, n_holdout: samples fitted and held out.
+    """
+
+    law: object
+    params: dict
+    preload_source: str
+    rmse_fit_n: float
+    rmse_holdout_n: float
+    initial_rmse_fit_n: float
+    initial_rmse_holdout_n: float
+    loss_history: list
+    wall_s: float
+    n_fit: int
+    n_holdout: int
+
+
+# ---------------------------------------------------------------------------------------------
+# Parametrisation
+
+
+def initial_params(cfg: IdentifyConfig, preload_depth_m: float = DEFAULT_PRELOAD_DEPTH_M) -> dict:
+    """A starting guess in physical units: the study's default laws, branch times spread 0.1-10 s."""
+    if cfg.law == "hysteretic":
+        d = contact.default_sponge()
+        n = cfg.n_branches
+        if n == 3:
+            kb, tau = np.asarray(d.k_branch_n_per_m, float), np.asarray(d.tau_branch_s, float)
+        else:
+            kb = np.full(n, float(np.sum(d.k_branch_n_per_m)) / n)
+            tau = np.exp(np.linspace(np.log(0.1), np.log(10.0), n)) if n > 1 else np.array([1.0])
+        p = {"k_eq_n_per_m": float(d.k_eq_n_per_m), "k_branch_n_per_m": kb, "tau_branch_s": tau}
+    elif cfg.law == "kelvin_voigt":
+        d = contact.KelvinVoigt()
+        p = {"stiffness_n_per_m": float(d.stiffness_n_per_m), "damping_ns_per_m": float(d.damping_ns_per_m)}
+    else:
+        d = contact.HuntCrossley()
+        p = {"stiffness": float(d.stiffness), "exponent": float(d.exponent), "damping_s_per_m": float(d.damping_s_per_m)}
+    return p | {"preload_depth_m": float(preload_depth_m)}
+
+
+def _to_theta(law: str, p: dict) -> dict:
+    log = lambda v: jnp.log(jnp.asarray(v, dtype=float))  # noqa: E731
+    th = {"log_d0": log(p["preload_depth_m"])}
+    if law == "hysteretic":
+        return th | {"log_k_eq": log(p["k_eq_n_per_m"]), "log_k_branch": log(p["k_branch_n_per_m"]),
+                     "log_tau": log(p["tau_branch_s"])}
+    if law == "kelvin_voigt":
+        return th | {"log_k": log(p["stiffness_n_per_m"]), "log_c": log(p["damping_ns_per_m"])}
+    n = jnp.asarray(p["exponent"], dtype=float)
+    u = jnp.log((n - 1.0) / (3.0 - n))  # inverse of n = 1 + 2 sigmoid(u)
+    return th | {"log_f_ref": log(p["stiffness"] * _HC_REF_DEPTH_M ** p["exponent"]), "u_exponent": u,
+                 "log_d": log(p["damping_s_per_m"])}
+
+
+def _from_theta(law: str, th: dict) -> tuple[object, jax.Array]:
+    d0 = jnp.exp(th["log_d0"])
+    if law == "hysteretic":
+        return contact.HystereticSponge(k_eq_n_per_m=jnp.exp(th["log_k_eq"]), k_branch_n_per_m=jnp.exp(th["log_k_branch"]),
+                                        tau_branch_s=jnp.exp(th["log_tau"])), d0
+    if law == "kelvin_voigt":
+        return contact.KelvinVoigt(stiffness_n_per_m=jnp.exp(th["log_k"]), damping_ns_per_m=jnp.exp(th["log_c"])), d0
+    n = 1.0 + 2.0 * jax.nn.sigmoid(th["u_exponent"])
+    k = jnp.exp(th["log_f_ref"]) / _HC_REF_DEPTH_M ** n
+    return contact.HuntCrossley(stiffness=k, exponent=n, damping_s_per_m=jnp.exp(th["log_d"])), d0
+
+
+def law_of(cfg: IdentifyConfig, params: dict):
+    """The `softforce.contact` law of physical parameters (as in `IdentifyResult.params`)."""
+    law, _ = _from_theta(cfg.law, _to_theta(cfg.law, params))
+    return law
+
+
+def _physical(law_name: str, law, d0) -> dict:
+    val = lambda x: np.asarray(x, float).tolist()  # noqa: E731
+    names = {"hysteretic": ("k_eq_n_per_m", "k_branch_n_per_m", "tau_branch_s"),
+             "kelvin_voigt": ("stiffness_n_per_m", "damping_ns_per_m"),
+             "hunt_crossley": ("stiffness", "exponent", "damping_s_per_m")}[law_name]
+    out = {k: val(getattr(law, k)) for k in names}
+    if law_name == "hysteretic":  # report the branches from fast to slow
+        order = np.argsort(out["tau_branch_s"])
+        out["tau_branch_s"] = [out["tau_branch_s"][i] for i in order]
+        out["k_branch_n_per_m"] = [out["k_branch_n_per_m"][i] for i in order]
+    return out | {"preload_depth_m": float(d0)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Data and prediction
+
+
+def _trials(log, holdout_fraction: float):
+    """Trials padded to one length: z (J, T), fz (J, T), fit mask, holdout mask, valid mask."""
+    sl = log.trial_slices()
+    if not sl:
+        raise UsageError(f"log {log.source} has no samples")
+    T = max(s.stop - s.start for _, s in sl)
+    J = len(sl)
+    z, fz = np.zeros((J, T)), np.zeros((J, T))
+    fit, hold = np.zeros((J, T), bool), np.zeros((J, T), bool)
+    for j, (_, s) in enumerate(sl):
+        n = s.stop - s.start
+        z[j, :n], fz[j, :n] = log.z[s], log.fz[s]
+        z[j, n:], fz[j, n:] = log.z[s.stop - 1], log.fz[s.stop - 1]  # hold: causal, masked out
+        n_fit = n - int(round(holdout_fraction * n))
+        fit[j, :n_fit] = True
+        hold[j, n_fit:n] = True
+    return z, fz, fit, hold
+
+
+def predict_force(law, z_m, preload_depth_m, dt_s: float) -> jax.Array:
+    """The log's force as the model predicts it: ``F(d0 + z) - F0`` (N), zeroed at trial start.
+
+    Args:
+      law: a contact law.
+      z_m: tool position (m), zeroed at trial start, positive into the sponge, shape (..., T).
+      preload_depth_m: depth d0 (m) at trial start, the sponge relaxed there.
+      dt_s: sample period (s).
+
+    Returns:
+      Predicted zeroed force (N), shaped like `z_m`.
+    """
+    out = contact.simulate_indentation(law, preload_depth_m + z_m, dt_s, initial_depth_m=preload_depth_m)
+    return out.force - out.force[..., :1]
+
+
+def _sidecar_preload(log):
+    for k in _SIDECAR_PRELOAD_KEYS:
+        v = log.meta.get(k)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 < v <= 0.05:
+            return float(v)
+    return None
+
+
+def identify(log, cfg: IdentifyConfig = IdentifyConfig(), *, init: dict | None = None, progress: bool = False) -> IdentifyResult:
+    """Fit a contact law to a log by Adam then L-BFGS (optax) through `simulate_indentation`.
+
+    Args:
+      log: a `softforce.data.Log` (from `softforce.data.read_log`).
+      cfg: the `IdentifyConfig`.
+      init: starting parameters in physical units (as `initial_params`, whose output is the
+        default); its ``preload_depth_m`` starts (or, when not fitted, is replaced by) the preload.
+      progress: show a tqdm bar over the steps.
+
+    Returns:
+      `IdentifyResult`.
+
+    Raises:
+      UsageError: the preload must come from the sidecar but the sidecar has none; no fit samples.
+      SoftforceError: the loss is not finite at the start.
+    """
+    import optax
+    from tqdm import tqdm
+
+    t_start = time.perf_counter()
+    side = _sidecar_preload(log)
+    if cfg.preload_depth_m is not None:
+        d0, source = cfg.preload_depth_m, "given"
+    elif cfg.preload == "sidecar" or (cfg.preload == "auto" and side is not None):
+        if side is None:
+            raise UsageError(
+                f"log {log.source}: --preload sidecar needs the sidecar to declare preload_depth_m (m); it has none"
+            )
+        d0, source = side, "sidecar"
+    else:
+        d0, source = None, "fit"
+    p0 = dict(initial_params(cfg) if init is None else init)
+    if d0 is not None:
+        p0["preload_depth_m"] = d0
+    dt = 1.0 / float(log.sample_rate_hz)
+    z, fz, fit, hold = _trials(log, cfg.holdout_fraction)
+    if not fit.any():
+        raise UsageError("no samples left to fit; lower holdout_fraction")
+    z, fz = jnp.asarray(z), jnp.asarray(fz)
+    fit_j, hold_j = jnp.asarray(fit), jnp.asarray(hold)
+    theta0 = _to_theta(cfg.law, p0)
+    fixed = {} if source == "fit" else {"log_d0": theta0.pop("log_d0")}
+
+    def residual(th):
+        law, d0_ = _from_theta(cfg.law, th | fixed)
+        return predict_force(law, z, d0_, dt) - fz
+
+    def masked_mse(r, m):
+        return jnp.sum(jnp.where(m, r * r, 0.0)) / jnp.maximum(jnp.sum(m), 1)
+
+    def loss(th):
+        return masked_mse(residual(th), fit_j)
+
+    @jax.jit
+    def rmses(th):
+        r = residual(th)
+        return jnp.sqrt(masked_mse(r, fit_j)), jnp.sqrt(masked_mse(r, hold_j))
+
+    loss_j = jax.jit(loss)
+    l0 = float(loss_j(theta0))
+    if not np.isfinite(l0):
+        raise SoftforceError("the loss is not finite at the starting parameters; check the log's units (m, N)")
+    history = []
+    best = (l0, theta0)
+
+    def keep(v, th):
+        nonlocal best
+        v = float(v)
+        history.append(v)
+        if np.isfinite(v) and v < best[0]:
+            best = (v, th)
+
+    bar = tqdm(total=cfg.adam_steps + cfg.lbfgs_steps, desc="identify", unit="step", disable=not progress)
+    th = theta0
+    if cfg.adam_steps:
+        adam = optax.adam(optax.cosine_decay_schedule(cfg.adam_lr, cfg.adam_steps, 0.1))
+
+        @jax.jit
+        def adam_step(th, st):
+            v, g = jax.value_and_grad(loss)(th)
+            u, st = adam.update(g, st, th)
+            return optax.apply_updates(th, u), st, v
+
+        st = adam.init(th)
+        for _ in range(cfg.adam_steps):
+            new, st, v = adam_step(th, st)
+            keep(v, th)
+            th = new
+            bar.update(1)
+        th = best[1]
+    if cfg.lbfgs_steps:
+        lbfgs = optax.lbfgs()
+        vg = optax.value_and_grad_from_state(loss)
+
+        @jax.jit
+        def lbfgs_step(th, st):
+            v, g = vg(th, state=st)
+            u, st = lbfgs.update(g, st, th, value=v, grad=g, value_fn=loss)
+            return optax.apply_updates(th, u), st, v
+
+        st = lbfgs.init(th)
+        for _ in range(cfg.lbfgs_steps):
+            new, st, v = lbfgs_step(th, st)
+            keep(v, th)
+            if not np.isfinite(float(v)):
+                break
+            th = new
+            bar.update(1)
+        keep(loss_j(th), th)
+    bar.close()
+    th = best[1]
+    law, d0_fit = _from_theta(cfg.law, th | fixed)
+    r_fit, r_hold = (float(v) for v in rmses(th))
+    i_fit, i_hold = (float(v) for v in rmses(theta0))
+    return IdentifyResult(
+        law=law,
+        params=_physical(cfg.law, law, d0_fit),
+        preload_source=source,
+        rmse_fit_n=r_fit,
+        rmse_holdout_n=r_hold if hold.any() else float("nan"),
+        initial_rmse_fit_n=i_fit,
+        initial_rmse_holdout_n=i_hold if hold.any() else float("nan"),
+        loss_history=history,
+        wall_s=time.perf_counter() - t_start,
+        n_fit=int(fit.sum()),
+        n_holdout=int(hold.sum()),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Simulated logs (tests, the report)
+
+
+def simulated_log(
+    law,
+    *,
+    n_trials: int = 3,
+    n_samples: int = 3000,
+    preload_depth_m: float = DEFAULT_PRELOAD_DEPTH_M,
+    amplitude_m: float = 0.007,
+    frequency_range_hz=(0.03, 1.0),
+    noise_n: float = 0.03,
+    sample_rate_hz: float = 125.0,
+    seed: int = 0,
+):
+    """A log of `law` under random multisine indentations, with Gaussian force noise.
+
+    Per trial the position is a sum of three sines (frequencies log-uniform in
+    `frequency_range_hz`, random phases and weights) starting at 0 and scaled to
+    ``max |z| = amplitude_m``; with the default 7 mm around a 6 mm preload the tool leaves
+    the sponge now and then. The force is `predict_force` plus N(0, noise_n^2).
+
+    Returns:
+      A `softforce.data.Log` whose sidecar meta holds ``preload_depth_m`` and the law.
+    """
+    from .data import Log
+
+    rng = np.random.default_rng(seed)
+    dt = 1.0 / sample_rate_hz
+    t = np.arange(n_samples) * dt
+    lo, hi = np.log(frequency_range_hz[0]), np.log(frequency_range_hz[1])
+    f = np.exp(rng.uniform(lo, hi, (n_trials, 3, 1)))
+    ph = rng.uniform(0, 2 * np.pi, (n_trials, 3, 1))
+    w = rng.uniform(0.5, 1.0, (n_trials, 3, 1))
+    z = np.sum(w * (np.sin(2 * np.pi * f * t + ph) - np.sin(ph)), axis=1)
+    z *= amplitude_m / np.abs(z).max(axis=1, keepdims=True)
+    v = np.gradient(z, dt, axis=1)
+    force = np.asarray(predict_force(law, jnp.asarray(z), preload_depth_m, dt), float)
+    fz = force + rng.normal(0.0, noise_n, force.shape)
+    meta = {"sample_rate_hz": sample_rate_hz, "generator": "softforce.identify.simulated_log", "seed": seed,
+            "preload_depth_m": preload_depth_m, "noise_n": noise_n,
+            "sponge": {f_.name: np.asarray(getattr(law, f_.name)).tolist() for f_ in dataclasses.fields(law)}}
+    return Log(t=np.tile(t, n_trials), z=z.ravel(), fz=fz.ravel(), vz_cmd=v.ravel(),
+               trial=np.repeat(np.arange(n_trials, dtype=np.int64), n_samples), meta=meta,
+               sample_rate_hz=float(sample_rate_hz), source=f"simulated_log(seed={seed})")
+
+
+def _sidecar_errors(log, cfg: IdentifyConfig, params: dict):
+    """Relative errors against the sponge a simulated log's sidecar declares (same law and shapes)."""
+    truth = log.meta.get("sponge")
+    scales = log.meta.get("stiffness_scale")
+    if not isinstance(truth, dict) or (isinstance(scales, list) and any(s != 1 for s in scales)):
+        return None
+    out = {}
+    for k, v in params.items():
+        if k == "preload_depth_m":
+            ref = _sidecar_preload(log)
+        else:
+            ref = truth.get(k)
+        if ref is None:
+            continue
+        a, b = np.asarray(v, float), np.asarray(ref, float)
+        if a.shape != b.shape:
+            return None
+        if k == "tau_branch_s" and "k_branch_n_per_m" in truth:
+            b = np.sort(b)
+        if k == "k_branch_n_per_m" and "tau_branch_s" in truth:
+            b = b[np.argsort(np.asarray(truth["tau_branch_s"], float))]
+        if np.any(b == 0):
+            continue
+        out[k] = (a / b - 1.0).tolist()
+    return out or None
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+
+def _plot(path: Path, log, cfg: IdentifyConfig, res: IdentifyResult) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    z, fz, fit, hold = _trials(log, cfg.holdout_fraction)
+    pred = np.asarray(predict_force(res.law, jnp.asarray(z), res.params["preload_depth_m"], 1.0 / log.sample_rate_hz))
+    J = min(len(z), 4)
+    fig, axes = plt.subplots(J, 1, figsize=(11, 2.4 * J), squeeze=False)
+    for j in range(J):
+        n = int((fit[j] | hold[j]).sum())
+        t = np.arange(n) / log.sample_rate_hz
+        ax = axes[j, 0]
+        ax.plot(t, fz[j, :n], lw=0.6, color="0.5", label="log fz")
+        ax.plot(t, pred[j, :n], lw=1.0, color="tab:blue", label="fitted model")
+        if hold[j].any():
+            t0 = t[int(fit[j].sum())] if fit[j].sum() < n else t[-1]
+            ax.axvspan(t0, t[-1], color="tab:orange", alpha=0.15, label="held out")
+        ax.set_ylabel(f"trial {j}\nforce (N)")
+        ax.legend(loc="upper right", fontsize=7)
+    axes[-1, 0].set_xlabel("time (s)")
+    fig.suptitle(f"{cfg.law} fit: RMSE {res.rmse_fit_n:.3g} N fitted, {res.rmse_holdout_n:.3g} N held out", fontsize=10)
+    fig.tight_layout()
+    with atomic_savefig(path) as tmp:
+        fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    d = IdentifyConfig()
+    p.add_argument("--data", required=True, help="log CSV (t, z, fz, vz_cmd[, trial]); a sidecar LOG.csv.json is read")
+    p.add_argument("--out", required=True, help="output folder (params.json, report.json, fit.png, manifest.json)")
+    p.add_argument("--law", choices=LAWS, default=d.law, help="contact law to fit")
+    p.add_argument("--branches", type=int, default=d.n_branches, help="Maxwell branches of the hysteretic sponge")
+    p.add_argument("--preload", choices=PRELOAD_MODES, default=d.preload,
+                   help="preload depth: fit it, take the sidecar's preload_depth_m, or auto (sidecar if declared)")
+    p.add_argument("--preload-depth", type=float, default=None, help="known preload depth (m); overrides --preload")
+    p.add_argument("--holdout", type=float, default=d.holdout_fraction, help="fraction of each trial held out at its end")
+    p.add_argument("--adam-steps", type=int, default=d.adam_steps, help="Adam steps before L-BFGS")
+    p.add_argument("--lbfgs-steps", type=int, default=d.lbfgs_steps, help="L-BFGS iterations")
+    p.add_argument("--sample-rate", type=float, default=None, help="sample rate (Hz) when the sidecar declares none")
+
+
+def main(args) -> int:
+    from .data import read_log
+
+    cfg = IdentifyConfig(law=args.law, n_branches=args.branches, preload=args.preload, preload_depth_m=args.preload_depth,
+                         holdout_fraction=args.holdout, adam_steps=args.adam_steps, lbfgs_steps=args.lbfgs_steps)
+    log = read_log(args.data, args.sample_rate)
+    out = Path(args.out)
+    with OutputLock(out):
+        write_manifest(out, to_dict(cfg) | {"data": str(args.data)})
+        res = identify(log, cfg, progress=True)
+        atomic_write_json(out / "params.json", {"law": cfg.law, "params": res.params, "preload_source": res.preload_source})
+        report = {
+            "data": str(args.data), "samples_fitted": res.n_fit, "samples_held_out": res.n_holdout,
+            "rmse_fit_n": res.rmse_fit_n, "rmse_holdout_n": res.rmse_holdout_n,
+            "initial_rmse_fit_n": res.initial_rmse_fit_n, "initial_rmse_holdout_n": res.initial_rmse_holdout_n,
+            "wall_s": res.wall_s, "loss_history_n2": res.loss_history, "config": to_dict(cfg),
+            "relative_error_vs_sidecar_sponge": _sidecar_errors(log, cfg, res.params),
+        }
+        atomic_write_json(out / "report.json", report)
+        _plot(out / "fit.png", log, cfg, res)
+    print(f"identify {cfg.law}: " + ", ".join(f"{k}={_fmt(v)}" for k, v in res.params.items())
+          + f" (preload: {res.preload_source}); force RMSE {res.rmse_fit_n:.4g} N fitted, {res.rmse_holdout_n:.4g} N held out "
+          f"(start: {res.initial_rmse_holdout_n:.4g} N); {res.wall_s:.1f} s")
+    return 0
+
+
+def _fmt(v) -> str:
+    return "[" + ", ".join(f"{x:.4g}" for x in v) + "]" if isinstance(v, list) else f"{v:.4g}"

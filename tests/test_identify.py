@@ -1,0 +1,100 @@
+"""Identification: known sponges recovered from noisy simulated logs, preload handling, CLI, bad input."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from softforce import cli, contact
+from softforce.errors import UsageError
+from softforce.identify import IdentifyConfig, identify, initial_params, predict_force, simulated_log
+
+TRUE = contact.HystereticSponge(k_eq_n_per_m=1500.0, k_branch_n_per_m=jnp.array([700.0, 500.0, 800.0]),
+                                tau_branch_s=jnp.array([0.2, 2.0, 8.0]))
+
+
+def _rel(a, b):
+    return np.abs(np.asarray(a, float) / np.asarray(b, float) - 1.0)
+
+
+def test_recovers_hysteretic_sponge_within_5_percent():
+    log = simulated_log(TRUE, n_trials=3, n_samples=2500, noise_n=0.03, seed=1)
+    cfg = IdentifyConfig(preload="fit", adam_steps=200, lbfgs_steps=250)
+    start = initial_params(cfg) | {"preload_depth_m": 0.0045}  # the default sponge, a wrong preload: a perturbed start
+    assert np.all(_rel(start["k_branch_n_per_m"], TRUE.k_branch_n_per_m) > 0.1)
+    res = identify(log, cfg, init=start)
+    p = res.params
+    assert _rel(p["k_eq_n_per_m"], 1500.0) < 0.05
+    assert np.all(_rel(p["k_branch_n_per_m"], [700.0, 500.0, 800.0]) < 0.05), p
+    assert np.all(_rel(p["tau_branch_s"], [0.2, 2.0, 8.0]) < 0.05), p
+    assert _rel(p["preload_depth_m"], 0.006) < 0.05
+    # Held-out prediction at the noise level, far below the starting guess's.
+    assert res.rmse_holdout_n < 0.036 and res.rmse_holdout_n < 0.05 * res.initial_rmse_holdout_n
+    assert res.n_holdout == 3 * 500 and res.preload_source == "fit"
+
+
+@pytest.mark.parametrize(
+    "law, name, truth",
+    [
+        (contact.HuntCrossley(stiffness=5e4, exponent=1.5, damping_s_per_m=10.0), "hunt_crossley",
+         {"stiffness": 5e4, "exponent": 1.5, "damping_s_per_m": 10.0}),
+        (contact.KelvinVoigt(stiffness_n_per_m=2000.0, damping_ns_per_m=40.0), "kelvin_voigt",
+         {"stiffness_n_per_m": 2000.0, "damping_ns_per_m": 40.0}),
+    ],
+)
+def test_recovers_other_laws(law, name, truth):
+    log = simulated_log(law, n_trials=2, n_samples=1500, seed=2)
+    res = identify(log, IdentifyConfig(law=name, preload="fit", adam_steps=150, lbfgs_steps=150))
+    for k, v in truth.items():
+        assert _rel(res.params[k], v) < 0.05, (k, res.params)
+    assert _rel(res.params["preload_depth_m"], 0.006) < 0.05
+
+
+def test_preload_from_sidecar_or_refused():
+    log = simulated_log(TRUE, n_trials=1, n_samples=300, preload_depth_m=0.004, seed=3)
+    res = identify(log, IdentifyConfig(preload="auto", adam_steps=3, lbfgs_steps=0))
+    assert res.preload_source == "sidecar" and res.params["preload_depth_m"] == pytest.approx(0.004)
+    given = identify(log, IdentifyConfig(preload_depth_m=0.005, adam_steps=3, lbfgs_steps=0))
+    assert given.preload_source == "given" and given.params["preload_depth_m"] == pytest.approx(0.005)
+    bare = type(log)(t=log.t, z=log.z, fz=log.fz, vz_cmd=log.vz_cmd, trial=log.trial, source="bare.csv")
+    with pytest.raises(UsageError, match="needs the sidecar to declare preload_depth_m"):
+        identify(bare, IdentifyConfig(preload="sidecar"))
+
+
+def test_prediction_is_zeroed_at_trial_start():
+    z = jnp.concatenate([jnp.zeros(10), jnp.linspace(0.0, 0.002, 50)])
+    f = predict_force(TRUE, z, 0.006, 0.008)
+    assert float(f[0]) == 0.0 and float(f[-1]) > 2.0
+
+
+def test_cli_identify_from_csv(tmp_path, capsys):
+    log = simulated_log(TRUE, n_trials=2, n_samples=400, seed=4)
+    path = tmp_path / "run.csv"
+    log.write(path)
+    out = tmp_path / "fit"
+    rc = cli.main(["identify", "--data", str(path), "--out", str(out), "--adam-steps", "30", "--lbfgs-steps", "20"])
+    assert rc == 0
+    params = json.loads((out / "params.json").read_text())
+    assert params["law"] == "hysteretic" and params["preload_source"] == "sidecar"
+    report = json.loads((out / "report.json").read_text())
+    assert report["samples_held_out"] == 160 and report["rmse_holdout_n"] < report["initial_rmse_holdout_n"]
+    assert set(report["relative_error_vs_sidecar_sponge"]) >= {"k_eq_n_per_m", "tau_branch_s"}
+    assert (out / "fit.png").exists() and (out / "manifest.json").exists()
+    assert "identify hysteretic" in capsys.readouterr().out
+    assert cli.main(["identify", "--data", str(tmp_path / "missing.csv"), "--out", str(out)]) == 2
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"law": "maxwell"}, "law must be one of hysteretic, kelvin_voigt, hunt_crossley"),
+        ({"preload": "guess"}, "preload must be one of auto, fit, sidecar"),
+        ({"holdout_fraction": 0.95}, r"holdout_fraction must be in \[0.0, 0.9\]"),
+        ({"adam_steps": 0, "lbfgs_steps": 0}, "adam_steps \\+ lbfgs_steps >= 1"),
+        ({"preload_depth_m": -0.001}, "preload_depth_m must be in"),
+    ],
+)
+def test_bad_config(kwargs, match):
+    with pytest.raises(UsageError, match=match):
+        IdentifyConfig(**kwargs)
