@@ -25,5 +25,7 @@ def asset_path(name: str = "") -> Path:
 
         base = Path(str(files("softforce.assets")))
     except (ModuleNotFoundError, TypeError):
+        base = None
+    if base is None or not (base / "ur10_sponge.xml").is_file():
         base = Path(__file__).resolve().parent.parent / "assets"
     return base / name if name else base
