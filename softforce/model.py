@@ -84,6 +84,25 @@ HISTORY_KEYS = ("train_loss", "val_loss", "train_mae_mps", "val_mae_mps")
 # --------------------------------------------------------------------------- network
 
 
+@jax.custom_jvp
+def softsign(x):
+    """``x / (|x| + 1)``, the values of ``jax.nn.soft_sign``, with a cheaper derivative.
+
+    The derivative ``1 / (|x| + 1)^2`` is computed as ``(1 - |softsign(x)|)^2`` from the
+    output, without the divisions and selects of differentiating through ``abs``;
+    that halves the cost of the activations' backward pass in training.
+    """
+    return x / (jnp.abs(x) + 1)
+
+
+@softsign.defjvp
+def _softsign_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    y = softsign(x)
+    d = 1 - jnp.abs(y)
+    return y, t * (d * d)
+
+
 class SpongeMLP(nnx.Module):
     """MLP on standardised inputs: n_inputs -> hidden... (softsign) -> n_outputs (linear).
 
@@ -107,7 +126,7 @@ class SpongeMLP(nnx.Module):
     def __call__(self, x):
         """Scaled inputs (..., n_inputs) -> scaled outputs (..., n_outputs)."""
         for layer in self.hidden:
-            x = jax.nn.soft_sign(layer(x))
+            x = softsign(layer(x))
         return self.out(x)
 
 
@@ -147,7 +166,7 @@ def apply(params: NeuralParams, x):
     for i, (w, b) in enumerate(zip(params.kernels, params.biases)):
         h = h @ w + b
         if i < n - 1:
-            h = jax.nn.soft_sign(h)
+            h = softsign(h)
     return h[..., 0] * params.y_scale + params.y_mean
 
 
@@ -318,21 +337,39 @@ def _mix32(h):
     return h ^ (h >> 16)
 
 
-def shuffle_indices(key, n: int, rounds: int = 6):
+def _divmod_small(x, d: int):
+    """``(x // d, x % d)`` for int32 ``0 <= x < 2**24`` and a constant d, without integer division.
+
+    XLA's CPU integer division does not vectorise; a float32 estimate (off by at most
+    one, as x is exact in float32) and an integer correction do.
+    """
+    q = jnp.floor(x.astype(jnp.float32) * np.float32(1.0 / d)).astype(jnp.int32)
+    r = x - q * d
+    q, r = jnp.where(r < 0, q - 1, q), jnp.where(r < 0, r + d, r)
+    q, r = jnp.where(r >= d, q + 1, q), jnp.where(r >= d, r - d, r)
+    return q, r
+
+
+def shuffle_indices(key, n: int, rounds: int = 4):
     """A pseudorandom permutation of ``range(n)`` drawn from `key`, without sorting.
 
     ``jax.random.permutation`` sorts, which costs ~15-35 ms for 38,400 indices on a
     CPU, more than the epoch it shuffles. This is a keyed bijection instead: a
     `rounds`-round alternating-radix Feistel network on Z_a x Z_b (a = ceil(sqrt(n)),
     b = ceil(n / a)) with cycle walking back into [0, n) (Black & Rogaway, "Ciphers
-    with arbitrary finite domains", 2002); elementwise, ~2 ms.
+    with arbitrary finite domains", 2002), with murmur3's finaliser as round function;
+    elementwise and vectorised, well under a millisecond for 38,400 indices.
 
     Args:
-      key: a PRNG key; n: static size (>= 1).
+      key: a PRNG key.
+      n: static size, 1 <= n < 2**24.
+      rounds: Feistel rounds (even, >= 2; 4 by default, as Luby-Rackoff).
 
     Returns:
       int32 array of shape (n,), a permutation of 0..n-1.
     """
+    if not 1 <= n < 2**24:
+        raise UsageError(f"shuffle_indices supports 1 <= n < 2**24 samples (got {n})")
     a = int(np.ceil(np.sqrt(n)))
     b = -(-n // a)
     round_keys = jax.random.bits(key, (rounds,), jnp.uint32)
@@ -340,18 +377,21 @@ def shuffle_indices(key, n: int, rounds: int = 6):
     def encrypt(x):
         ra, rb = a, b
         for i in range(rounds):
-            left, right = x // jnp.uint32(rb), x % jnp.uint32(rb)
-            f = _mix32(right * jnp.uint32(0x9E3779B1) ^ round_keys[i]) % jnp.uint32(ra)
-            x = right * jnp.uint32(ra) + (left + f) % jnp.uint32(ra)
+            left, right = _divmod_small(x, rb)  # left in Z_ra, right in Z_rb
+            h = _mix32(right.astype(jnp.uint32) * jnp.uint32(0x9E3779B1) ^ round_keys[i])
+            f = (((h >> 16) * jnp.uint32(ra)) >> 16).astype(jnp.int32)  # in [0, ra)
+            w = left + f
+            w = jnp.where(w >= ra, w - ra, w)
+            x = right * ra + w  # now radices (rb, ra)
             ra, rb = rb, ra
         return x
 
-    x = encrypt(jnp.arange(n, dtype=jnp.uint32))
-    x = jax.lax.while_loop(lambda x: jnp.any(x >= n), lambda x: jnp.where(x >= n, encrypt(x), x), x)
-    return x.astype(jnp.int32)
+    x = encrypt(jnp.arange(n, dtype=jnp.int32))
+    return jax.lax.while_loop(lambda x: jnp.any(x >= n), lambda x: jnp.where(x >= n, encrypt(x), x), x)
 
 
 _UNROLL = 1
+_EVAL_CHUNK = 1024
 
 
 def _schedule(config: TrainConfig):
@@ -392,6 +432,25 @@ def make_trainer(config: TrainConfig, n_train: int, target_scale_mps: float = 1.
         err = forward(params, xb) - yb
         return jnp.mean(optax.log_cosh(err)), jnp.mean(jnp.abs(err))
 
+    def evaluate(params, Xv, yv):
+        """Mean log-cosh loss and MAE over a whole split, in chunks that stay in cache."""
+        n = Xv.shape[0]
+        chunk = min(_EVAL_CHUNK, n)
+        n_chunks = -(-n // chunk)
+        pad = n_chunks * chunk - n
+        Xc = jnp.pad(Xv, ((0, pad), (0, 0))).reshape(n_chunks, chunk, Xv.shape[1])
+        yc = jnp.pad(yv, (0, pad)).reshape(n_chunks, chunk)
+        wc = (jnp.arange(n_chunks * chunk) < n).astype(yv.dtype).reshape(n_chunks, chunk)
+
+        def body(acc, xs):
+            xb, yb, wb = xs
+            err = forward(params, xb) - yb
+            return (acc[0] + jnp.sum(wb * optax.log_cosh(err)), acc[1] + jnp.sum(wb * jnp.abs(err))), None
+
+        zero = jnp.zeros((), yv.dtype)
+        (loss, mae), _ = jax.lax.scan(body, (zero, zero), (Xc, yc, wc))
+        return loss / n, mae / n
+
     def init(key) -> TrainState:
         k_init, k_shuffle = jax.random.split(key)
         _, params = nnx.split(SpongeMLP(n_inputs, hidden, rngs=nnx.Rngs(params=k_init)))
@@ -400,19 +459,23 @@ def make_trainer(config: TrainConfig, n_train: int, target_scale_mps: float = 1.
             epoch=jnp.zeros((), jnp.int32), diverged_epoch=jnp.full((), -1, jnp.int32),
         )
 
-    def one_epoch(state: TrainState, X, y, Xv, yv):
+    def one_epoch(state: TrainState, Xy, Xv, yv):
         perm = shuffle_indices(jax.random.fold_in(state.key, state.epoch), n_train)
-        batches = perm[: steps * batch].reshape(steps, batch)
+        # One gather per epoch, then each step slices its batch at a loop-counter offset
+        # (under vmap over seeds this avoids both per-step gathers and a transpose).
+        shuffled = Xy.at[perm[: steps * batch]].get(mode="promise_in_bounds")
 
-        def step(carry, batch):
+        def step(carry, i):
             params, opt_state = carry
-            (loss, mae), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, *batch)
+            b = jax.lax.dynamic_slice_in_dim(shuffled, i * batch, batch, axis=0)
+            (loss, mae), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, b[:, :-1], b[:, -1])
             updates, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state), (loss, mae)
 
-        # one gather per epoch, then the scan slices batches off the leading axis
-        (params, opt_state), (losses, maes) = jax.lax.scan(step, (state.params, state.opt_state), (X[batches], y[batches]), unroll=_UNROLL)
-        val_loss, val_mae = loss_fn(params, Xv, yv)
+        (params, opt_state), (losses, maes) = jax.lax.scan(
+            step, (state.params, state.opt_state), jnp.arange(steps), unroll=_UNROLL
+        )
+        val_loss, val_mae = evaluate(params, Xv, yv)
         hist = {
             "train_loss": jnp.mean(losses),
             "val_loss": val_loss,
@@ -424,9 +487,11 @@ def make_trainer(config: TrainConfig, n_train: int, target_scale_mps: float = 1.
         return params, opt_state, hist, finite
 
     def run(state: TrainState, X, y, Xv, yv, n_epochs: int):
+        Xy = jnp.concatenate([X, y[:, None].astype(X.dtype)], axis=1)
+
         def body(state, _):
             def live(state):
-                params, opt_state, hist, finite = one_epoch(state, X, y, Xv, yv)
+                params, opt_state, hist, finite = one_epoch(state, Xy, Xv, yv)
                 keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)  # noqa: E731
                 new = state.replace(
                     params=keep(params, state.params), opt_state=keep(opt_state, state.opt_state),
