@@ -127,6 +127,11 @@ def test_shuffle_indices_is_a_permutation(n):
         assert not np.array_equal(p, np.asarray(shuffle_indices(jax.random.key(4), n)))
 
 
+def test_shuffle_indices_limits():
+    with pytest.raises(UsageError, match="2\\*\\*24"):
+        shuffle_indices(jax.random.key(0), 2**24)
+
+
 # ----------------------------------------------------------------- training
 
 
@@ -309,8 +314,28 @@ def test_run_train_end_to_end_deterministic_and_resumable(log_file, tmp_path):
     run_train([log_file], tmp_path / "c", TrainConfig(epochs=2, batch_size=32, chunk_epochs=2, seed=3), progress=False, plots=False)
     s3 = run_train([log_file], tmp_path / "c", cfg, progress=False, plots=False)
     assert s3["resumed_from_epoch"] == 2
+
+    # a run killed after its first chunk resumes from the state saved atomically in DIR
+    import softforce.train as train_module
+
+    real_save = train_module._save_state
+
+    def save_then_die(*args, **kwargs):
+        real_save(*args, **kwargs)
+        raise KeyboardInterrupt
+
+    train_module._save_state = save_then_die
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_train([log_file], tmp_path / "d", cfg, progress=False, plots=False)
+    finally:
+        train_module._save_state = real_save
+    assert not (tmp_path / "d" / "model").exists() and not (tmp_path / "d" / ".softforce.lock").exists()
+    s4 = run_train([log_file], tmp_path / "d", cfg, progress=False, plots=False)
+    assert s4["resumed_from_epoch"] == 2
+
     a = _arrays(tmp_path / "a")
-    for other in ("b", "c"):
+    for other in ("b", "c", "d"):
         b = _arrays(tmp_path / other)
         for k in a:
             np.testing.assert_array_equal(a[k], b[k])
