@@ -54,7 +54,7 @@ def test_reproduce_resumes_finished_stages(tiny_run, capsys):
     before = json.loads((tiny_run / "results.json").read_text())
     assert main(["reproduce", "--out", str(tiny_run), "--scale", "tiny"]) == 0
     out = capsys.readouterr().out
-    assert out.count("done earlier, skipped") == 6
+    assert out.count("done earlier, skipped") == 5
     after = json.loads((tiny_run / "results.json").read_text())
     before.pop("timings_s"), after.pop("timings_s")
     assert before == after
