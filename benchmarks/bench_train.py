@@ -28,6 +28,17 @@ from softforce.data import make_dataset, synthetic_log
 from softforce.model import SpongeModel, TrainConfig, check_history, make_train, predict
 
 
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def _data():
     ds = make_dataset(synthetic_log(n_trials=20, n_samples=3002, seed=0), seed=0)
     return ds, ds.scaled("train"), ds.scaled("val")
@@ -128,6 +139,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     ds, tr, va = _data()
+    load_before = os.getloadavg()[0]
     print(f"{ds.n_samples} samples ({len(tr[1])} train = {len(tr[1]) // 128} minibatches/epoch), "
           f"{args.epochs} epochs, batch 128, {os.cpu_count()} CPU cores, jax {jax.__version__} on {jax.devices()[0].platform}")
     rows = {}
@@ -168,9 +180,12 @@ def main(argv=None):
           f"previous-velocity baseline {quality['naive_previous_velocity_test_mae_mps']:.3g} m/s")
     if "torch_final_val_mae_mps" in quality:
         print(f"torch final val MAE: {quality['torch_final_val_mae_mps']:.3g} m/s")
+    load = (load_before, os.getloadavg()[0])
+    print(f"1-minute load average {load[0]:.1f} before, {load[1]:.1f} after ({os.cpu_count()} cores; other jobs share them)")
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"date": time.strftime("%Y-%m-%d"), "machine": f"{os.cpu_count()}-core CPU ({platform.processor() or platform.machine()})",
+            json.dump({"date": time.strftime("%Y-%m-%d"), "machine": f"{os.cpu_count()}-core CPU ({_cpu_name()})",
+                       "load_average_1min": load, "jax": jax.__version__,
                        "epochs": args.epochs, "n_samples": ds.n_samples, "n_train": len(tr[1]),
                        "rows": rows, "ratios": ratios, "quality": quality}, f, indent=2)
 
