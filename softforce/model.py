@@ -89,8 +89,8 @@ def softsign(x):
     """``x / (|x| + 1)``, the values of ``jax.nn.soft_sign``, with a cheaper derivative.
 
     The derivative ``1 / (|x| + 1)^2`` is computed as ``(1 - |softsign(x)|)^2`` from the
-    output, without the divisions and selects of differentiating through ``abs``;
-    that halves the cost of the activations' backward pass in training.
+    output, without the divisions and selects of differentiating through ``abs``
+    (a cheaper backward pass in training).
     """
     return x / (jnp.abs(x) + 1)
 
@@ -353,8 +353,8 @@ def _divmod_small(x, d: int):
 def shuffle_indices(key, n: int, rounds: int = 4):
     """A pseudorandom permutation of ``range(n)`` drawn from `key`, without sorting.
 
-    ``jax.random.permutation`` sorts, which costs ~15-35 ms for 38,400 indices on a
-    CPU, more than the epoch it shuffles. This is a keyed bijection instead: a
+    ``jax.random.permutation`` sorts, which took ~35 ms for 38,400 indices on a
+    2-core CPU, more than the epoch it shuffles. This is a keyed bijection instead: a
     `rounds`-round alternating-radix Feistel network on Z_a x Z_b (a = ceil(sqrt(n)),
     b = ceil(n / a)) with cycle walking back into [0, n) (Black & Rogaway, "Ciphers
     with arbitrary finite domains", 2002), with murmur3's finaliser as round function;
