@@ -27,9 +27,14 @@ causally filtered positions (`softforce.signal.lowpass_step`, 300 warm-up sample
 Training (`make_train`) is a pure function of a key and the scaled data, one jit
 for the whole loop, vmappable over seeds::
 
-    train = make_train(TrainConfig(), n_train=len(X_tr), target_scale_mps=ds.y_scaler.scale)
-    params, history = jax.jit(train)(jax.random.key(0), X_tr, y_tr, X_va, y_va)
-    many = jax.jit(jax.vmap(train, in_axes=(0, None, None, None, None)))(jax.random.split(key, 8), ...)
+    ds = softforce.data.make_dataset(logs)
+    (X_tr, y_tr), (X_va, y_va) = ds.scaled("train"), ds.scaled("val")
+    train = make_train(TrainConfig(), n_train=len(y_tr), target_scale_mps=ds.y_scaler.scale)
+    state, history = jax.jit(train)(jax.random.key(0), X_tr, y_tr, X_va, y_va)
+    check_history(state)                          # SoftforceError on a non-finite loss
+    model = SpongeModel.from_train_state(train.trainer, state, ds.x_scaler, ds.y_scaler)
+    states, histories = jax.jit(jax.vmap(train, in_axes=(0, None, None, None, None)))(
+        jax.random.split(jax.random.key(0), 8), X_tr, y_tr, X_va, y_va)   # 8 seeds at once
 """
 
 from __future__ import annotations
@@ -390,8 +395,8 @@ def shuffle_indices(key, n: int, rounds: int = 4):
     return jax.lax.while_loop(lambda x: jnp.any(x >= n), lambda x: jnp.where(x >= n, encrypt(x), x), x)
 
 
-_UNROLL = 1
-_EVAL_CHUNK = 1024
+_UNROLL = 1  # lax.scan unroll of the minibatch loop (larger: slower compile, no clear gain on 2 cores)
+_EVAL_CHUNK = 1024  # validation samples per chunk: activations stay in cache when vmapped over seeds
 
 
 def _schedule(config: TrainConfig):
