@@ -21,7 +21,7 @@ The same data, configuration and seed give bitwise-identical results on a CPU.
 Command line (mounted by `softforce.cli` as ``softforce train``)::
 
     softforce train --data run1.csv run2.csv --out runs/sponge [--epochs 300] [--batch-size 128]
-                    [--seed 0] [--sample-rate 125] [--config train.json] [--fresh] [--no-progress]
+                    [--seed 0] [--sample-rate 125] [--config train.json] [--fresh] [--no-progress] [--no-plots]
 """
 
 from __future__ import annotations
@@ -130,8 +130,18 @@ def _cached_trainer(config: TrainConfig, n_train: int, target_scale_mps: float):
 
 
 def _trainer(config: TrainConfig, n_train: int, target_scale_mps: float):
-    """The trainer and its jitted chunk runner, reused by runs in one process (epochs do not matter)."""
-    return _cached_trainer(dataclasses.replace(config, epochs=1, chunk_epochs=1), n_train, target_scale_mps)
+    """The trainer and its jitted chunk runner, reused by runs in one process.
+
+    Only the fields the training loop itself uses are part of the cache key (the seed
+    enters through the key, the data settings through n_train and the target scale).
+    """
+    d = TrainConfig()
+    loop_only = dataclasses.replace(
+        config, epochs=1, chunk_epochs=1, seed=0, val_fraction=d.val_fraction, test_fraction=d.test_fraction,
+        cutoff_hz=d.cutoff_hz, filter_order=d.filter_order, drop_contact_lost=d.drop_contact_lost,
+        scale_target=d.scale_target,
+    )
+    return _cached_trainer(loop_only, n_train, target_scale_mps)
 
 
 def run_train(
@@ -390,6 +400,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--config", default=None, metavar="FILE", help="TrainConfig as JSON or TOML; flags override it")
     parser.add_argument("--fresh", action="store_true", help="ignore a saved training state in --out and start again")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-plots", action="store_true", help="write no PNG plots")
     return parser
 
 
@@ -405,6 +416,7 @@ def train_main(args: argparse.Namespace) -> int:
     summary = run_train(
         args.data, args.out, config, sample_rate_hz=args.sample_rate,
         progress=not getattr(args, "no_progress", False), resume=not getattr(args, "fresh", False),
+        plots=not getattr(args, "no_plots", False),
     )
     m = summary["metrics"]
     print(

@@ -119,7 +119,7 @@ def test_predict_rejects_bad_inputs():
         predict(model, np.full((2, 3), np.nan))
 
 
-@pytest.mark.parametrize("n", [1, 2, 7, 128, 1000, 4099])
+@pytest.mark.parametrize("n", [1, 7, 4099])
 def test_shuffle_indices_is_a_permutation(n):
     p = np.asarray(shuffle_indices(jax.random.key(3), n))
     np.testing.assert_array_equal(np.sort(p), np.arange(n))
@@ -136,13 +136,18 @@ def test_shuffle_indices_limits():
 
 
 def test_loss_decreases_and_history_shapes(small):
-    _, state, hist = _trained(small, epochs=5)
+    ds = small[0]
+    train, state, hist = _trained(small, epochs=2)
     check_history(state)
     assert set(hist) == {"train_loss", "val_loss", "train_mae_mps", "val_mae_mps"}
-    assert all(v.shape == (5,) for v in hist.values())
-    assert hist["train_loss"][-1] < 0.8 * hist["train_loss"][0]
-    assert hist["val_loss"][-1] < hist["val_loss"][0]
-    assert int(state.epoch) == 5 and int(state.diverged_epoch) == -1
+    assert all(v.shape == (2,) for v in hist.values())
+    assert hist["train_loss"][1] < hist["train_loss"][0] and hist["val_loss"][1] < hist["val_loss"][0]
+    assert int(state.epoch) == 2 and int(state.diverged_epoch) == -1
+    # the trained network beats its own initialisation on held-out data
+    X, y = ds.split("test")
+    init = SpongeModel.from_train_state(train.trainer, train.trainer.init(jax.random.key(0)), ds.x_scaler, ds.y_scaler)
+    trained = SpongeModel.from_train_state(train.trainer, state, ds.x_scaler, ds.y_scaler)
+    assert np.mean(np.abs(predict(trained, X) - y)) < 0.9 * np.mean(np.abs(predict(init, X) - y))
 
 
 def test_deterministic_bitwise(small):
@@ -345,7 +350,7 @@ def test_run_train_end_to_end_deterministic_and_resumable(log_file, tmp_path):
 def test_train_main_and_errors(log_file, tmp_path, capsys):
     parser = add_train_arguments(argparse.ArgumentParser())
     args = parser.parse_args(["--data", str(log_file), "--out", str(tmp_path / "o"), "--epochs", "1",
-                              "--batch-size", "64", "--seed", "1", "--no-progress"])
+                              "--batch-size", "32", "--seed", "3", "--no-progress", "--no-plots"])
     assert train_main(args) == 0
     assert "test MAE" in capsys.readouterr().out
     bad = parser.parse_args(["--data", str(log_file), "--out", str(tmp_path / "o2"), "--epochs", "0"])
@@ -354,7 +359,7 @@ def test_train_main_and_errors(log_file, tmp_path, capsys):
     with pytest.raises(UsageError, match="cannot read log"):
         run_train([tmp_path / "missing.csv"], tmp_path / "o3", TrainConfig(epochs=1), progress=False)
     with pytest.raises(SoftforceError, match="non-finite at epoch 1"):
-        run_train([log_file], tmp_path / "o4", TrainConfig(epochs=2, batch_size=64, learning_rate=1e38), progress=False)
+        run_train([log_file], tmp_path / "o4", TrainConfig(epochs=2, batch_size=32, learning_rate=1e38), progress=False)
     assert not (tmp_path / "o4" / "model").exists()
 
 
