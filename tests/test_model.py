@@ -16,7 +16,6 @@ from softforce.data import Scaler, make_dataset, synthetic_log
 from softforce.errors import SoftforceError, UsageError
 from softforce.model import (
     FORMAT_VERSION,
-    NeuralParams,
     SpongeMLP,
     SpongeModel,
     TrainConfig,
