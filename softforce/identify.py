@@ -11,7 +11,10 @@ log (`softforce.data.read_log`) through `softforce.contact.simulate_indentation`
   model's force at the first sample is the preload force ``F0``; the log's force is zeroed
   there, hence the model of the log is ``fz = F(d0 + z) - F0`` (force = fz + preload force).
 
-The loss is the mean squared force residual (N^2) over the fitted samples. Parameters are
+The position is first cleaned (a median of 3 removes isolated sensor spikes; a zero-phase
+5 Hz low-pass removes most of its noise, which the fast branch would otherwise turn into a
+biased, softer fit) and re-zeroed. The loss is the mean squared force residual (N^2) over
+the fitted samples. Parameters are
 optimised in log space (every stiffness, time constant, damping and ``d0``); the
 Hunt-Crossley law ``F = k x^n (1 + d x')`` is parametrised by its force at 5 mm,
 ``F_5mm = k (5 mm)^n``, and its exponent ``n = 1 + 2 sigmoid(u)`` in (1, 3), since ``k``
@@ -92,6 +95,12 @@ class IdentifyConfig:
       adam_steps: Adam steps before L-BFGS (>= 0).
       adam_lr: Adam's step in log-parameter units.
       lbfgs_steps: L-BFGS iterations (>= 0).
+      despike: replace each position sample by the median of it and its two neighbours
+        (removes the position sensor's isolated spikes).
+      z_filter_hz: cutoff (Hz) of a zero-phase 2nd-order Butterworth low-pass of the
+        position, or None. Position noise enters the model's input: through the sponge's
+        fast branch it would bias the fit (errors in variables) towards a softer, slower
+        fast branch; 5 Hz keeps the excitation (below 1-2 Hz) and removes most of the noise.
     """
 
     law: str = "hysteretic"
@@ -102,6 +111,8 @@ class IdentifyConfig:
     adam_steps: int = 300
     adam_lr: float = 0.05
     lbfgs_steps: int = 300
+    despike: bool = True
+    z_filter_hz: float | None = 5.0
 
     def __post_init__(self):
         if self.law not in LAWS:
@@ -118,6 +129,8 @@ class IdentifyConfig:
             check_range("IdentifyConfig.preload_depth_m", self.preload_depth_m, 0.0, 0.05, low_inclusive=False)
         check_range("IdentifyConfig.holdout_fraction", self.holdout_fraction, 0.0, 0.9)
         check_range("IdentifyConfig.adam_lr", self.adam_lr, 0.0, 1.0, low_inclusive=False)
+        if self.z_filter_hz is not None:
+            check_range("IdentifyConfig.z_filter_hz", self.z_filter_hz, 0.0, None, low_inclusive=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,6 +147,12 @@ class IdentifyResult:
       loss_history: loss (N^2) per optimiser step (Adam, then L-BFGS).
       wall_s: fitting time (s), compilation included.
       n_fit, n_holdout: samples fitted and held out.
+      std_errors: approximate standard errors of the fitted parameters from the
+        Gauss-Newton covariance ``s^2 (J^T J)^-1`` at the fit (J: the residual's Jacobian in
+        the fitted log-parameters, s^2: the residual variance): relative for every
+        log-parametrised quantity (``k_eq_n_per_m``: 0.01 is 1 %; lists per branch), absolute
+        for the Hunt-Crossley ``exponent``. They assume white residuals; large ones name the
+        parameters the log does not determine.
     """
 
     law: object
@@ -147,6 +166,7 @@ class IdentifyResult:
     wall_s: float
     n_fit: int
     n_holdout: int
+    std_errors: dict | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -222,19 +242,43 @@ def _physical(law_name: str, law, d0) -> dict:
 # Data and prediction
 
 
-def _trials(log, holdout_fraction: float):
-    """Trials padded to one length: z (J, T), fz (J, T), fit mask, holdout mask, valid mask."""
+def _position(z_m, cfg: IdentifyConfig, sample_rate_hz: float) -> np.ndarray:
+    """One trial's position after the configured despiking and zero-phase low-pass (m)."""
+    z = np.asarray(z_m, np.float64)
+    if cfg.despike and len(z) >= 3:
+        p = np.pad(z, 1, mode="edge")
+        z = np.median(np.stack([p[:-2], p[1:-1], p[2:]]), axis=0)
+    if cfg.z_filter_hz is not None:
+        from .signal import butterworth_lowpass
+
+        if not cfg.z_filter_hz < 0.5 * sample_rate_hz:
+            raise UsageError(
+                f"z_filter_hz must be below the Nyquist frequency {0.5 * sample_rate_hz:g} Hz (got {cfg.z_filter_hz:g})"
+            )
+        # Odd extension over three filter time constants at both ends (the filter's own padding
+        # is a few samples), so the first sample, which fixes the trial's zero, stays put.
+        pad = min(len(z) - 1, int(np.ceil(3.0 * sample_rate_hz / cfg.z_filter_hz)))
+        zp = np.concatenate([2 * z[0] - z[pad:0:-1], z, 2 * z[-1] - z[-2 : -pad - 2 : -1]])
+        with jax.enable_x64(True):
+            zp = np.asarray(butterworth_lowpass(zp, cfg.z_filter_hz, sample_rate_hz, 2, zero_phase=True), np.float64)
+        z = zp[pad : pad + len(z)]
+    return z
+
+
+def _trials(log, cfg: IdentifyConfig):
+    """Trials padded to one length: z (J, T) preprocessed, fz (J, T), fit mask, holdout mask."""
     sl = log.trial_slices()
     if not sl:
         raise UsageError(f"log {log.source} has no samples")
     T = max(s.stop - s.start for _, s in sl)
     J = len(sl)
+    holdout_fraction = cfg.holdout_fraction
     z, fz = np.zeros((J, T)), np.zeros((J, T))
     fit, hold = np.zeros((J, T), bool), np.zeros((J, T), bool)
     for j, (_, s) in enumerate(sl):
         n = s.stop - s.start
-        z[j, :n], fz[j, :n] = log.z[s], log.fz[s]
-        z[j, n:], fz[j, n:] = log.z[s.stop - 1], log.fz[s.stop - 1]  # hold: causal, masked out
+        z[j, :n], fz[j, :n] = _position(log.z[s], cfg, float(log.sample_rate_hz)), log.fz[s]
+        z[j, n:], fz[j, n:] = z[j, n - 1], log.fz[s.stop - 1]  # hold: causal, masked out
         n_fit = n - int(round(holdout_fraction * n))
         fit[j, :n_fit] = True
         hold[j, n_fit:n] = True
@@ -268,6 +312,10 @@ def _sidecar_preload(log):
 def identify(log, cfg: IdentifyConfig = IdentifyConfig(), *, init: dict | None = None, progress: bool = False) -> IdentifyResult:
     """Fit a contact law to a log by Adam then L-BFGS (optax) through `simulate_indentation`.
 
+    The fit runs in float64 (``jax.enable_x64``): near the optimum the loss changes in its
+    sixth digit, below float32's resolution over thousands of samples, and L-BFGS's line
+    search would stop early.
+
     Args:
       log: a `softforce.data.Log` (from `softforce.data.read_log`).
       cfg: the `IdentifyConfig`.
@@ -276,12 +324,17 @@ def identify(log, cfg: IdentifyConfig = IdentifyConfig(), *, init: dict | None =
       progress: show a tqdm bar over the steps.
 
     Returns:
-      `IdentifyResult`.
+      `IdentifyResult` (its law's leaves are float64 arrays).
 
     Raises:
       UsageError: the preload must come from the sidecar but the sidecar has none; no fit samples.
       SoftforceError: the loss is not finite at the start.
     """
+    with jax.enable_x64(True):
+        return _identify(log, cfg, init, progress)
+
+
+def _identify(log, cfg: IdentifyConfig, init, progress: bool) -> IdentifyResult:
     import optax
     from tqdm import tqdm
 
@@ -301,7 +354,7 @@ def identify(log, cfg: IdentifyConfig = IdentifyConfig(), *, init: dict | None =
     if d0 is not None:
         p0["preload_depth_m"] = d0
     dt = 1.0 / float(log.sample_rate_hz)
-    z, fz, fit, hold = _trials(log, cfg.holdout_fraction)
+    z, fz, fit, hold = _trials(log, cfg)
     if not fit.any():
         raise UsageError("no samples left to fit; lower holdout_fraction")
     z, fz = jnp.asarray(z), jnp.asarray(fz)
@@ -380,8 +433,9 @@ def identify(log, cfg: IdentifyConfig = IdentifyConfig(), *, init: dict | None =
     law, d0_fit = _from_theta(cfg.law, th | fixed)
     r_fit, r_hold = (float(v) for v in rmses(th))
     i_fit, i_hold = (float(v) for v in rmses(theta0))
+    std = _std_errors(cfg.law, th, lambda t: residual(t)[fit_j], r_fit**2)
     return IdentifyResult(
-        law=law,
+        law=jax.tree_util.tree_map(np.asarray, law),
         params=_physical(cfg.law, law, d0_fit),
         preload_source=source,
         rmse_fit_n=r_fit,
@@ -392,7 +446,37 @@ def identify(log, cfg: IdentifyConfig = IdentifyConfig(), *, init: dict | None =
         wall_s=time.perf_counter() - t_start,
         n_fit=int(fit.sum()),
         n_holdout=int(hold.sum()),
+        std_errors=std,
     )
+
+
+_THETA_NAMES = {"log_d0": "preload_depth_m", "log_k_eq": "k_eq_n_per_m", "log_k_branch": "k_branch_n_per_m",
+                "log_tau": "tau_branch_s", "log_k": "stiffness_n_per_m", "log_c": "damping_ns_per_m",
+                "log_f_ref": "force_at_5mm_n", "u_exponent": "exponent", "log_d": "damping_s_per_m"}
+
+
+def _std_errors(law_name: str, th: dict, residual_fn, sigma2: float):
+    """Gauss-Newton standard errors per parameter (see `IdentifyResult.std_errors`), or None on failure."""
+    from jax.flatten_util import ravel_pytree
+
+    flat, unravel = ravel_pytree(th)
+    try:
+        J = np.asarray(jax.jit(jax.jacfwd(lambda v: residual_fn(unravel(v))))(flat), np.float64)
+        cov = sigma2 * np.linalg.pinv(J.T @ J)
+    except Exception:  # noqa: BLE001 - a diagnostic; the fit stands without it
+        return None
+    sd = unravel(jnp.asarray(np.sqrt(np.clip(np.diag(cov), 0.0, None))))
+    out = {}
+    for k, v in sd.items():
+        v = np.asarray(v, float)
+        if k == "u_exponent":
+            sig = 1.0 / (1.0 + np.exp(-float(th[k])))
+            v = 2.0 * sig * (1.0 - sig) * v
+        if law_name == "hysteretic" and k in ("log_k_branch", "log_tau"):
+            order = np.argsort(np.asarray(th["log_tau"]))  # the order of `_physical`
+            v = v[order]
+        out[_THETA_NAMES[k]] = v.tolist() if v.ndim else float(v)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -480,7 +564,7 @@ def _plot(path: Path, log, cfg: IdentifyConfig, res: IdentifyResult) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    z, fz, fit, hold = _trials(log, cfg.holdout_fraction)
+    z, fz, fit, hold = _trials(log, cfg)
     pred = np.asarray(predict_force(res.law, jnp.asarray(z), res.params["preload_depth_m"], 1.0 / log.sample_rate_hz))
     J = min(len(z), 4)
     fig, axes = plt.subplots(J, 1, figsize=(11, 2.4 * J), squeeze=False)
@@ -516,13 +600,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--adam-steps", type=int, default=d.adam_steps, help="Adam steps before L-BFGS")
     p.add_argument("--lbfgs-steps", type=int, default=d.lbfgs_steps, help="L-BFGS iterations")
     p.add_argument("--sample-rate", type=float, default=None, help="sample rate (Hz) when the sidecar declares none")
+    p.add_argument("--no-despike", action="store_true", help="keep isolated position spikes (no median of 3)")
+    p.add_argument("--z-filter", type=float, default=d.z_filter_hz,
+                   help="zero-phase low-pass cutoff (Hz) of the position; 0 for none")
 
 
 def main(args) -> int:
     from .data import read_log
 
     cfg = IdentifyConfig(law=args.law, n_branches=args.branches, preload=args.preload, preload_depth_m=args.preload_depth,
-                         holdout_fraction=args.holdout, adam_steps=args.adam_steps, lbfgs_steps=args.lbfgs_steps)
+                         holdout_fraction=args.holdout, adam_steps=args.adam_steps, lbfgs_steps=args.lbfgs_steps,
+                         despike=not args.no_despike, z_filter_hz=args.z_filter or None)
     log = read_log(args.data, args.sample_rate)
     out = Path(args.out)
     with OutputLock(out):
@@ -533,7 +621,7 @@ def main(args) -> int:
             "data": str(args.data), "samples_fitted": res.n_fit, "samples_held_out": res.n_holdout,
             "rmse_fit_n": res.rmse_fit_n, "rmse_holdout_n": res.rmse_holdout_n,
             "initial_rmse_fit_n": res.initial_rmse_fit_n, "initial_rmse_holdout_n": res.initial_rmse_holdout_n,
-            "wall_s": res.wall_s, "loss_history_n2": res.loss_history, "config": to_dict(cfg),
+            "std_errors": res.std_errors, "wall_s": res.wall_s, "loss_history_n2": res.loss_history, "config": to_dict(cfg),
             "relative_error_vs_sidecar_sponge": _sidecar_errors(log, cfg, res.params),
         }
         atomic_write_json(out / "report.json", report)

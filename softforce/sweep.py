@@ -72,6 +72,7 @@ __all__ = [
     "make_evaluator",
     "run_sweep",
     "read_results",
+    "init_distributed",
     "add_arguments",
     "main",
 ]
@@ -639,6 +640,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=d.seed, help="master seed")
     p.add_argument("--no-plots", action="store_true", help="skip the heatmap PNGs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("several hosts (jax.distributed; see docs/beyond.md)")
+    g.add_argument("--distributed", action="store_true",
+                   help="call jax.distributed.initialize() first (cluster settings auto-detected, e.g. Slurm)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="coordinator address (process 0's host)")
+    g.add_argument("--num-processes", type=int, default=None, help="number of processes (hosts)")
+    g.add_argument("--process-id", type=int, default=None, help="this process's index, 0 .. num-processes - 1")
 
 
 def config_from_args(args) -> SweepConfig:
@@ -658,7 +665,26 @@ def config_from_args(args) -> SweepConfig:
     )
 
 
+def init_distributed(coordinator=None, num_processes=None, process_id=None) -> None:
+    """`jax.distributed.initialize` with CPU collectives over gloo; call before any JAX work.
+
+    Args:
+      coordinator: ``"host:port"`` of process 0, or None to auto-detect (Slurm, Open MPI, TPU pods, ...).
+      num_processes: number of processes, or None to auto-detect.
+      process_id: this process's index, or None to auto-detect.
+    """
+    given = [v is not None for v in (coordinator, num_processes, process_id)]
+    if any(given) and not all(given):
+        raise UsageError("--coordinator, --num-processes and --process-id go together (or use --distributed alone)")
+    if num_processes is not None and not (0 <= process_id < num_processes):
+        raise UsageError(f"--process-id must be in [0, {num_processes - 1}] (got {process_id})")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # only the CPU backend reads it
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id)
+
+
 def main(args) -> int:
+    if args.distributed or args.coordinator is not None or args.num_processes is not None or args.process_id is not None:
+        init_distributed(args.coordinator, args.num_processes, args.process_id)
     cfg = config_from_args(args)
     if jax.process_index() == 0:
         with OutputLock(args.out):

@@ -243,7 +243,7 @@ def make_cost(cfg: TuneConfig, *, plant=None, ff=None, smooth: bool = True, safe
 
     def cost(theta, key):
         k_noise, k_sponge = jax.random.split(key)
-        scale = jnp.exp(jax.random.uniform(k_sponge, (), minval=lo, maxval=hi)) if hi > lo else 1.0
+        scale = jnp.exp(jax.random.uniform(k_sponge, (), minval=lo, maxval=hi) if hi > lo else lo)
         params = base.replace(contact=_scaled_sponge(base.contact, scale, 1.0))
         ctrl, cparams = _controller(cfg, gains_of(theta, cfg, ff), ff)
         out = rollout(plant, params, ctrl, cparams, k_noise, force_ref=ref, safety=safety)

@@ -29,6 +29,9 @@ def test_recovers_hysteretic_sponge_within_5_percent():
     assert np.all(_rel(p["k_branch_n_per_m"], [700.0, 500.0, 800.0]) < 0.05), p
     assert np.all(_rel(p["tau_branch_s"], [0.2, 2.0, 8.0]) < 0.05), p
     assert _rel(p["preload_depth_m"], 0.006) < 0.05
+    # The errors are consistent with the Gauss-Newton standard errors.
+    for k, v in {"k_eq_n_per_m": 1500.0, "k_branch_n_per_m": [700.0, 500.0, 800.0], "tau_branch_s": [0.2, 2.0, 8.0]}.items():
+        assert np.all(_rel(p[k], v) < 4 * np.asarray(res.std_errors[k]) + 1e-3), (k, p[k], res.std_errors[k])
     # Held-out prediction at the noise level, far below the starting guess's.
     assert res.rmse_holdout_n < 0.036 and res.rmse_holdout_n < 0.05 * res.initial_rmse_holdout_n
     assert res.n_holdout == 3 * 500 and res.preload_source == "fit"
@@ -44,8 +47,8 @@ def test_recovers_hysteretic_sponge_within_5_percent():
     ],
 )
 def test_recovers_other_laws(law, name, truth):
-    log = simulated_log(law, n_trials=2, n_samples=1500, seed=2)
-    res = identify(log, IdentifyConfig(law=name, preload="fit", adam_steps=150, lbfgs_steps=150))
+    log = simulated_log(law, n_trials=2, n_samples=1200, seed=2)
+    res = identify(log, IdentifyConfig(law=name, preload="fit", adam_steps=100, lbfgs_steps=100))
     for k, v in truth.items():
         assert _rel(res.params[k], v) < 0.05, (k, res.params)
     assert _rel(res.params["preload_depth_m"], 0.006) < 0.05
@@ -60,6 +63,19 @@ def test_preload_from_sidecar_or_refused():
     bare = type(log)(t=log.t, z=log.z, fz=log.fz, vz_cmd=log.vz_cmd, trial=log.trial, source="bare.csv")
     with pytest.raises(UsageError, match="needs the sidecar to declare preload_depth_m"):
         identify(bare, IdentifyConfig(preload="sidecar"))
+
+
+def test_position_cleaning_removes_spikes_and_keeps_the_signal():
+    from softforce.identify import _position
+
+    t = np.arange(2000) * 0.008
+    z = 0.005 * np.sin(2 * np.pi * 0.3 * t + 0.4) - 0.005 * np.sin(0.4)
+    noisy = z + np.random.default_rng(0).normal(0, 2e-5, z.shape)
+    noisy[[100, 700, 1500]] += 5e-4  # isolated sensor spikes
+    clean = _position(noisy, IdentifyConfig(), 125.0)
+    assert np.abs(clean - z).max() < 3e-5 and np.sqrt(np.mean((clean - z) ** 2)) < 1e-5
+    smooth = _position(z, IdentifyConfig(), 125.0)
+    assert abs(smooth[0] - z[0]) < 1e-9 and np.abs(smooth - z).max() < 2e-5
 
 
 def test_prediction_is_zeroed_at_trial_start():

@@ -142,34 +142,25 @@ def test_four_devices_identical_to_one(tmp_path):
     assert a == b
 
 
-_MULTIHOST = textwrap.dedent(
-    """
-    import sys, jax
-    jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    port, pid, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
-    jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2, process_id=pid)
-    assert jax.device_count() == 4 and jax.local_device_count() == 2
-    from softforce.sweep import SweepConfig, run_sweep
-    cfg = SweepConfig(kp=(1e-3, 4e-3), ki=(2e-2,), references=("sinusoid/old", "step/new"), n_seeds=3,
-                      stiffness_scales=(0.8,), n_steps=300, chunk_size=6)
-    run_sweep(out, cfg, progress=False, plots=False)
-    """
-)
-
-
 @pytest.mark.slow
 def test_two_processes_identical_to_one_device(tmp_path):
-    """jax.distributed on CPU (gloo): 2 processes x 2 devices, only process 0 writes."""
+    """`softforce sweep --coordinator ...` on CPU (gloo): 2 processes x 2 devices, only process 0 writes."""
     import socket
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = str(s.getsockname()[1])
-    _run(_SCRIPT, tmp_path / "one", 1)
+    args = ["--kp", "1e-3,4e-3", "--ki", "2e-2", "--references", "sinusoid/old,step/new", "--stiffness", "0.8",
+            "--seeds", "3", "--steps", "300", "--chunk-size", "6", "--no-progress", "--no-plots"]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    procs = [subprocess.Popen([sys.executable, "-c", _MULTIHOST, port, str(i), str(tmp_path / "multi")], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    cmd = [sys.executable, "-m", "softforce.cli", "sweep", "--out", str(tmp_path / "multi"), *args,
+           "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id"]
+    procs = [subprocess.Popen([*cmd, str(i)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(2)]
     for p in procs:
         _, err = p.communicate(timeout=300)
         assert p.returncode == 0, err[-3000:]
+    manifest = json.loads((tmp_path / "multi" / "manifest.json").read_text())
+    assert len(manifest["devices"]) == 4
+    assert cli.main(["sweep", "--out", str(tmp_path / "one"), *args]) == 0
     assert (tmp_path / "multi" / "results.csv").read_bytes() == (tmp_path / "one" / "results.csv").read_bytes()
