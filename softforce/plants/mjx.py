@@ -28,12 +28,14 @@ The MuJoCo model is loaded and `mjx.put_model` once per plant and shared by ever
 environment; the vmappable parameters are the shared `PlantParams` (contact law, sensors,
 latency, faults). Build the plant inside ``jax.enable_x64(True)`` for float64 physics.
 
+On CPU, jit MJX work with `fast_jit` (XLA's CPU fusion emitters off): 25-40x faster.
+
 Examples:
   >>> import jax
   >>> plant = MJXPlant()
   >>> params = plant.default_params()
   >>> state = plant.reset(params, jax.random.key(0))
-  >>> state, obs = jax.jit(plant.step)(params, state, 0.0)
+  >>> state, obs = fast_jit(plant.step)(params, state, 0.0)
   >>> abs(float(obs.force_n)) < 0.05
   True
 """
@@ -51,9 +53,35 @@ from .. import ur10
 from ..errors import UsageError, check_range
 from .base import AxisArmParams, Plant, PlantParams
 
-__all__ = ["MJXPlant", "MJXPhysics", "identify_axis_arm", "AxisFit"]
+__all__ = [
+    "MJXPlant",
+    "MJXPhysics",
+    "identify_axis_arm",
+    "fit_axis_arm",
+    "AxisFit",
+    "c_reference_rollout",
+    "cpu_compiler_options",
+    "fast_jit",
+]
 
 _UP = (0.0, 0.0, 1.0)
+
+#: XLA's newer CPU fusion emitters compile MJX's many small fused loops into slow code: with them
+#: off, an MJX rollout on CPU runs 25-40x faster and compiles 3x faster (docs/plants.md).
+_CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def cpu_compiler_options() -> dict:
+    """XLA compiler options for MJX work: the CPU ones when the default backend is the CPU, else {}.
+
+    Use as ``jax.jit(fn, compiler_options=cpu_compiler_options())`` (or `fast_jit`).
+    """
+    return dict(_CPU_OPTIONS) if jax.default_backend() == "cpu" else {}
+
+
+def fast_jit(fn, **kwargs):
+    """`jax.jit` with `cpu_compiler_options` (a no-op difference off the CPU)."""
+    return jax.jit(fn, compiler_options=cpu_compiler_options(), **kwargs)
 
 
 @struct.dataclass
@@ -275,7 +303,7 @@ def _mjx_open_loop(plant: "MJXPlant", v_mps, force_n):
         ph = plant._physics_substep(params, ph, x[0], x[1])
         return ph, plant._tool_depth(params, ph)
 
-    run = jax.jit(jax.vmap(lambda v, f: jax.lax.scan(body, ph0, (v, f))[1]))
+    run = fast_jit(jax.vmap(lambda v, f: jax.lax.scan(body, ph0, (v, f))[1]))
     dtype = ph0.data.qpos.dtype
     return np.asarray(run(jnp.asarray(v_mps, dtype), jnp.asarray(force_n, dtype)), dtype=float) - float(z0)
 
