@@ -13,10 +13,11 @@ log (`softforce.data.read_log`) through `softforce.contact.simulate_indentation`
 
 The position is first cleaned (a median of 3 removes isolated sensor spikes; a zero-phase
 5 Hz low-pass removes most of its noise, which the fast branch would otherwise turn into a
-biased, softer fit) and re-zeroed. The loss is the mean squared force residual (N^2) over
-the fitted samples. Parameters are
-optimised in log space (every stiffness, time constant, damping and ``d0``); the
-Hunt-Crossley law ``F = k x^n (1 + d x')`` is parametrised by its force at 5 mm,
+biased, softer fit; the first sample, the trial's zero, is kept). The loss is the mean
+squared force residual (N^2) over the fitted samples. Parameters are optimised in log space
+(every stiffness, time constant and damping; ``d0`` through a sigmoid into (0, 50 mm),
+started at the best of a log grid, since its gradient vanishes where the model keeps
+contact); the Hunt-Crossley law ``F = k x^n (1 + d x')`` is parametrised by its force at 5 mm,
 ``F_5mm = k (5 mm)^n``, and its exponent ``n = 1 + 2 sigmoid(u)`` in (1, 3), since ``k``
 and ``n`` are strongly coupled. Optimisation is optax Adam (a robust start) then optax
 L-BFGS with its zoom line search (fast convergence on this smooth least-squares problem);
@@ -79,6 +80,8 @@ _SIDECAR_PRELOAD_KEYS = ("preload_depth_m", "rest_depth_m")
 _HC_REF_DEPTH_M = 0.005
 DEFAULT_PRELOAD_DEPTH_M = 0.006
 """Starting guess of the preload depth (m), the plant's default."""
+MAX_PRELOAD_DEPTH_M = 0.05
+"""Upper bound of a fitted preload depth (m), as `softforce.plants.PlantParams` allows."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,9 +153,10 @@ class IdentifyResult:
       std_errors: approximate standard errors of the fitted parameters from the
         Gauss-Newton covariance ``s^2 (J^T J)^-1`` at the fit (J: the residual's Jacobian in
         the fitted log-parameters, s^2: the residual variance): relative for every
-        log-parametrised quantity (``k_eq_n_per_m``: 0.01 is 1 %; lists per branch), absolute
-        for the Hunt-Crossley ``exponent``. They assume white residuals; large ones name the
-        parameters the log does not determine.
+        log-parametrised quantity and the preload (``k_eq_n_per_m``: 0.01 is 1 %; lists per
+        branch), absolute for the Hunt-Crossley ``exponent``; None for a parameter the loss
+        does not depend on at the fit (e.g. the preload of a log without contact loss). They
+        assume white residuals; large ones name the parameters the log does not determine.
     """
 
     law: object
@@ -195,7 +199,8 @@ def initial_params(cfg: IdentifyConfig, preload_depth_m: float = DEFAULT_PRELOAD
 
 def _to_theta(law: str, p: dict) -> dict:
     log = lambda v: jnp.log(jnp.asarray(v, dtype=float))  # noqa: E731
-    th = {"log_d0": log(p["preload_depth_m"])}
+    d0 = jnp.asarray(p["preload_depth_m"], dtype=float)
+    th = {"u_d0": jnp.log(d0 / (MAX_PRELOAD_DEPTH_M - d0))}  # inverse of d0 = D sigmoid(u)
     if law == "hysteretic":
         return th | {"log_k_eq": log(p["k_eq_n_per_m"]), "log_k_branch": log(p["k_branch_n_per_m"]),
                      "log_tau": log(p["tau_branch_s"])}
@@ -208,7 +213,7 @@ def _to_theta(law: str, p: dict) -> dict:
 
 
 def _from_theta(law: str, th: dict) -> tuple[object, jax.Array]:
-    d0 = jnp.exp(th["log_d0"])
+    d0 = MAX_PRELOAD_DEPTH_M * jax.nn.sigmoid(th["u_d0"])
     if law == "hysteretic":
         return contact.HystereticSponge(k_eq_n_per_m=jnp.exp(th["log_k_eq"]), k_branch_n_per_m=jnp.exp(th["log_k_branch"]),
                                         tau_branch_s=jnp.exp(th["log_tau"])), d0
@@ -360,80 +365,110 @@ def _identify(log, cfg: IdentifyConfig, init, progress: bool) -> IdentifyResult:
     z, fz = jnp.asarray(z), jnp.asarray(fz)
     fit_j, hold_j = jnp.asarray(fit), jnp.asarray(hold)
     theta0 = _to_theta(cfg.law, p0)
-    fixed = {} if source == "fit" else {"log_d0": theta0.pop("log_d0")}
+    fit_d0 = source == "fit"
+    u_start = theta0.pop("u_d0")
 
-    def residual(th):
-        law, d0_ = _from_theta(cfg.law, th | fixed)
+    def residual(th, u_d0):
+        law, d0_ = _from_theta(cfg.law, th | {"u_d0": u_d0})
         return predict_force(law, z, d0_, dt) - fz
 
     def masked_mse(r, m):
         return jnp.sum(jnp.where(m, r * r, 0.0)) / jnp.maximum(jnp.sum(m), 1)
 
-    def loss(th):
-        return masked_mse(residual(th), fit_j)
+    def loss(th, u_d0):
+        return masked_mse(residual(th, u_d0), fit_j)
 
     @jax.jit
-    def rmses(th):
-        r = residual(th)
+    def rmses(th, u_d0):
+        r = residual(th, u_d0)
         return jnp.sqrt(masked_mse(r, fit_j)), jnp.sqrt(masked_mse(r, hold_j))
 
     loss_j = jax.jit(loss)
-    l0 = float(loss_j(theta0))
+    l0 = float(loss_j(theta0, u_start))
     if not np.isfinite(l0):
         raise SoftforceError("the loss is not finite at the starting parameters; check the log's units (m, N)")
     history = []
-    best = (l0, theta0)
+    best = [l0, theta0, u_start]
 
-    def keep(v, th):
-        nonlocal best
+    def keep(v, th, u):
         v = float(v)
         history.append(v)
         if np.isfinite(v) and v < best[0]:
-            best = (v, th)
+            best[:] = [v, th, u]
 
     bar = tqdm(total=cfg.adam_steps + cfg.lbfgs_steps, desc="identify", unit="step", disable=not progress)
-    th = theta0
+    # 1. Adam on the law's parameters, the preload held at its start.
+    th, u = theta0, u_start
     if cfg.adam_steps:
         adam = optax.adam(optax.cosine_decay_schedule(cfg.adam_lr, cfg.adam_steps, 0.1))
 
         @jax.jit
-        def adam_step(th, st):
-            v, g = jax.value_and_grad(loss)(th)
-            u, st = adam.update(g, st, th)
-            return optax.apply_updates(th, u), st, v
+        def adam_step(th, st, u):
+            v, g = jax.value_and_grad(loss)(th, u)
+            upd, st = adam.update(g, st, th)
+            return optax.apply_updates(th, upd), st, v
 
         st = adam.init(th)
         for _ in range(cfg.adam_steps):
-            new, st, v = adam_step(th, st)
-            keep(v, th)
+            new, st, v = adam_step(th, st, u)
+            keep(v, th, u)
             th = new
             bar.update(1)
-        th = best[1]
+        keep(loss_j(th, u), th, u)
+        _, th, u = best
+    # 2. The preload: the best of a log grid with those parameters (its gradient vanishes
+    #    wherever the model keeps contact, so descent alone can stall on a too-deep preload).
+    if fit_d0:
+        d = np.r_[np.geomspace(1e-3, 3e-2, 30), MAX_PRELOAD_DEPTH_M / (1.0 + np.exp(-float(u)))]
+        cand = jnp.asarray(np.log(d / (MAX_PRELOAD_DEPTH_M - d)))
+        losses = np.asarray(jax.jit(jax.vmap(loss, in_axes=(None, 0)))(th, cand))
+        u = cand[int(np.nanargmin(losses))]
+        keep(np.nanmin(losses), th, u)
+    # 3. L-BFGS on everything fitted.
     if cfg.lbfgs_steps:
+        if fit_d0:
+            def obj(t):
+                return loss({k: v for k, v in t.items() if k != "u_d0"}, t["u_d0"])
+
+            x = th | {"u_d0": u}
+            split = lambda t: ({k: v for k, v in t.items() if k != "u_d0"}, t["u_d0"])  # noqa: E731
+        else:
+            u_fixed = u
+
+            def obj(t):
+                return loss(t, u_fixed)
+
+            x = th
+            split = lambda t: (t, u_fixed)  # noqa: E731
         lbfgs = optax.lbfgs()
-        vg = optax.value_and_grad_from_state(loss)
+        vg = optax.value_and_grad_from_state(obj)
 
         @jax.jit
-        def lbfgs_step(th, st):
-            v, g = vg(th, state=st)
-            u, st = lbfgs.update(g, st, th, value=v, grad=g, value_fn=loss)
-            return optax.apply_updates(th, u), st, v
+        def lbfgs_step(x, st):
+            v, g = vg(x, state=st)
+            upd, st = lbfgs.update(g, st, x, value=v, grad=g, value_fn=obj)
+            return optax.apply_updates(x, upd), st, v
 
-        st = lbfgs.init(th)
+        st = lbfgs.init(x)
         for _ in range(cfg.lbfgs_steps):
-            new, st, v = lbfgs_step(th, st)
-            keep(v, th)
+            new, st, v = lbfgs_step(x, st)
+            keep(v, *split(x))
             if not np.isfinite(float(v)):
                 break
-            th = new
+            x = new
             bar.update(1)
-        keep(loss_j(th), th)
+        keep(jax.jit(obj)(x), *split(x))
     bar.close()
-    th = best[1]
-    law, d0_fit = _from_theta(cfg.law, th | fixed)
-    r_fit, r_hold = (float(v) for v in rmses(th))
-    i_fit, i_hold = (float(v) for v in rmses(theta0))
-    std = _std_errors(cfg.law, th, lambda t: residual(t)[fit_j], r_fit**2)
+    _, th, u = best
+    law, d0_fit = _from_theta(cfg.law, th | {"u_d0": u})
+    r_fit, r_hold = (float(v) for v in rmses(th, u))
+    i_fit, i_hold = (float(v) for v in rmses(theta0, u_start))
+    fit_idx = np.flatnonzero(fit.ravel())
+    if fit_d0:
+        std = _std_errors(cfg.law, th | {"u_d0": u},
+                          lambda t: residual({k: v for k, v in t.items() if k != "u_d0"}, t["u_d0"]).ravel()[fit_idx], r_fit**2)
+    else:
+        std = _std_errors(cfg.law, th, lambda t: residual(t, u).ravel()[fit_idx], r_fit**2)
     return IdentifyResult(
         law=jax.tree_util.tree_map(np.asarray, law),
         params=_physical(cfg.law, law, d0_fit),
@@ -450,7 +485,7 @@ def _identify(log, cfg: IdentifyConfig, init, progress: bool) -> IdentifyResult:
     )
 
 
-_THETA_NAMES = {"log_d0": "preload_depth_m", "log_k_eq": "k_eq_n_per_m", "log_k_branch": "k_branch_n_per_m",
+_THETA_NAMES = {"u_d0": "preload_depth_m", "log_k_eq": "k_eq_n_per_m", "log_k_branch": "k_branch_n_per_m",
                 "log_tau": "tau_branch_s", "log_k": "stiffness_n_per_m", "log_c": "damping_ns_per_m",
                 "log_f_ref": "force_at_5mm_n", "u_exponent": "exponent", "log_d": "damping_s_per_m"}
 
@@ -462,20 +497,26 @@ def _std_errors(law_name: str, th: dict, residual_fn, sigma2: float):
     flat, unravel = ravel_pytree(th)
     try:
         J = np.asarray(jax.jit(jax.jacfwd(lambda v: residual_fn(unravel(v))))(flat), np.float64)
+        norms = np.linalg.norm(J, axis=0)
         cov = sigma2 * np.linalg.pinv(J.T @ J)
     except Exception:  # noqa: BLE001 - a diagnostic; the fit stands without it
         return None
-    sd = unravel(jnp.asarray(np.sqrt(np.clip(np.diag(cov), 0.0, None))))
+    var = np.clip(np.diag(cov), 0.0, None)
+    var = np.where(norms > 1e-9 * max(norms.max(), 1e-300), var, np.nan)  # no sensitivity: not determined
+    sd = unravel(jnp.asarray(np.sqrt(var)))
     out = {}
     for k, v in sd.items():
         v = np.asarray(v, float)
         if k == "u_exponent":
             sig = 1.0 / (1.0 + np.exp(-float(th[k])))
             v = 2.0 * sig * (1.0 - sig) * v
+        if k == "u_d0":
+            v = (1.0 - 1.0 / (1.0 + np.exp(-float(th[k])))) * v  # relative: d ln d0 / du = 1 - sigmoid(u)
+        v = np.where(np.isfinite(v), v, None) if v.ndim else (float(v) if np.isfinite(v) else None)
         if law_name == "hysteretic" and k in ("log_k_branch", "log_tau"):
             order = np.argsort(np.asarray(th["log_tau"]))  # the order of `_physical`
             v = v[order]
-        out[_THETA_NAMES[k]] = v.tolist() if v.ndim else float(v)
+        out[_THETA_NAMES[k]] = v.tolist() if isinstance(v, np.ndarray) else v
     return out
 
 
