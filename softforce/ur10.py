@@ -12,7 +12,7 @@ UR10 gives the same flange pose through `dh_fk` and through the MJCF.
 Examples:
   >>> import numpy as np
   >>> T = dh_fk(HOME_Q)
-  >>> np.round(T[:3, 2], 6).tolist()      # flange z axis: the tool points straight down
+  >>> (np.round(T[:3, 2], 6) + 0.0).tolist()      # flange z axis: the tool points straight down
   [0.0, 0.0, -1.0]
   >>> joint_index("elbow")
   2

@@ -7,8 +7,8 @@ flag is never flipped globally), the float32 (default) batch separately.
 Measured tolerances (2-core CPU, mujoco 3.17.0, jax 0.10.2, float64; 3 s press/release profile
 with a contact loss; docs/plants.md):
 
-* MJX vs the same loop on MuJoCo's C engine: depth 1.2e-15 m, force 4e-12 N (asserted: 1e-10 m, 1e-7 N).
-* axis plant (identified parameters) vs MJX: depth 6e-6 m, force 0.02 N (asserted: 2e-5 m, 0.1 N).
+* MJX vs the same loop on MuJoCo's C engine: depth 1.7e-15 m, force 4.8e-12 N (asserted: 1e-10 m, 1e-7 N).
+* axis plant (identified parameters) vs MJX: depth 1.0e-5 m, force 0.031 N (asserted: 2e-5 m, 0.1 N).
 """
 
 import jax

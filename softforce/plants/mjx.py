@@ -36,8 +36,8 @@ Examples:
   >>> params = plant.default_params()
   >>> state = plant.reset(params, jax.random.key(0))
   >>> state, obs = fast_jit(plant.step)(params, state, 0.0)
-  >>> abs(float(obs.force_n)) < 0.05
-  True
+  >>> round(float(obs.force_true_n), 1)     # the preload force, held: k_eq * 6 mm
+  7.8
 """
 
 from __future__ import annotations
@@ -397,8 +397,11 @@ def identify_axis_arm(plant: "MJXPlant") -> AxisArmParams:
     """The axis plant's arm dynamics (m, k, c) identified from the MJX plant (see `fit_axis_arm`).
 
     Examples:
-      >>> arm = identify_axis_arm(MJXPlant())   # doctest: +SKIP
-      >>> round(float(arm.stiffness_n_per_m), -3)   # doctest: +SKIP
+      >>> import jax
+      >>> with jax.enable_x64(True):             # doctest: +SKIP
+      ...     arm = identify_axis_arm(MJXPlant())
+      >>> round(arm.mass_kg, 2), round(arm.stiffness_n_per_m, -2), round(arm.damping_ns_per_m)  # doctest: +SKIP
+      (6.76, 34300.0, 829)
     """
     return fit_axis_arm(plant).params
 
