@@ -36,10 +36,6 @@ from .control import (
     ActorCriticParams,
     FeedforwardParams,
     FeedforwardPIController,
-    PController,
-    PIController,
-    PIParams,
-    PParams,
 )
 from .errors import SoftforceError, UsageError
 from .plants import make_plant
@@ -138,26 +134,14 @@ def ac_candidates(n: int, seed: int) -> dict[str, np.ndarray]:
     return out
 
 
-def _ac_params(shape: str, c: dict) -> ActorCriticParams:
-    w = AC_STUDY[shape]
+def _ac_params(shape: str | None, c: dict) -> ActorCriticParams:
+    """Actor-critic parameters of a candidate; reward weights from `c` or the study's for `shape`."""
+    w = {k: c[k] for k in ("q11", "q22", "r")} if shape is None else AC_STUDY[shape]
     return ActorCriticParams(
         actor_lr=c["actor_lr"], critic_lr=c["critic_lr"], lam=c["lam"],
         explore_var=c["explore_var"], explore_var_init=c["explore_var"] * c["explore_boost"],
         q11=w["q11"], q22=w["q22"], r=w["r"],
     )
-
-
-def _controller(name: str):
-    return {"P": PController(), "PI": PIController(), "P+FF": FeedforwardPIController(),
-            "PI+FF": FeedforwardPIController(), "AC": ActorCriticController()}[name]
-
-
-def _fixed_params(name: str, kp, ki, ff):
-    if name == "P":
-        return PParams(kp)
-    if name == "PI":
-        return PIParams(kp, ki)
-    return FeedforwardParams(kp_mps_per_n=kp, ki_mps_per_ns=ki, neural=ff["neural"], filter=ff["filter"])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -186,32 +170,45 @@ def _scores(trace, status, shape: str):
     return out
 
 
+def _jit(fn):
+    from .plants.mjx import cpu_compiler_options
+
+    return jax.jit(fn, compiler_options=cpu_compiler_options())
+
+
 @functools.lru_cache(maxsize=None)
-def _fixed_fn(plant, name):
-    ctrl = _controller(name)
+def _fixed_fn(plant):
+    """One compiled closed loop for all four fixed-gain controllers.
+
+    P, PI, P+FF and PI+FF are `FeedforwardPIController` with ki = 0 and/or a feedforward
+    weight of 0 (bitwise the same commands as `PController` and `PIController`), so a plant
+    compiles one function for every search and evaluation.
+    """
+    ctrl = FeedforwardPIController()
     pp = plant.default_params()
 
-    def one(kp_, ki_, ff, ref, key):
-        out = rollout(plant, pp, ctrl, _fixed_params(name, kp_, ki_, ff), key, force_ref=ref)
+    def one(kp_, ki_, ffw, ff, ref, key):
+        params = FeedforwardParams(kp_mps_per_n=kp_, ki_mps_per_ns=ki_, neural=ff["neural"], filter=ff["filter"], ff_scale=ffw)
+        out = rollout(plant, pp, ctrl, params, key, force_ref=ref)
         return out.trace, out.status
 
-    f = jax.vmap(jax.vmap(one, in_axes=(None, None, None, None, 0)), in_axes=(0, 0, None, None, None))
-    return jax.jit(f)
+    f = jax.vmap(jax.vmap(one, in_axes=(None, None, None, None, None, 0)), in_axes=(0, 0, None, None, None, None))
+    return _jit(f)
 
 
 @functools.lru_cache(maxsize=None)
-def _ac_fn(plant, shape, n_train):
+def _ac_fn(plant, n_train):
     ctrl = ActorCriticController()
     pp = plant.default_params()
 
     def one(c, train_ref, eval_ref, key):
         refs = jax.tree_util.tree_map(lambda a, b: jnp.stack([a] * n_train + [b]), train_ref, eval_ref)
-        out = rollout_trials(plant, pp, ctrl, _ac_params(shape, c), key, force_refs=refs)
+        out = rollout_trials(plant, pp, ctrl, _ac_params(None, c), key, force_refs=refs)
         last = jax.tree_util.tree_map(lambda x: x[-1], out.trace)
         return last, jnp.bitwise_or.reduce(out.status)
 
     f = jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0)), in_axes=(0, None, None, None))
-    return jax.jit(f)
+    return _jit(f)
 
 
 @functools.lru_cache(maxsize=None)
@@ -225,26 +222,20 @@ def _step_metrics_fn(n_samples):
     return jax.jit(jax.vmap(lambda ff, rr: metrics_lib.step_metrics(ff, rr, onsets)))
 
 
-def pparams_of(plant):
-    """The plant parameters used by the reproduction (the plant's defaults)."""
-    if id(plant) not in _PPARAMS:
-        _PPARAMS[id(plant)] = plant.default_params()
-    return _PPARAMS[id(plant)]
-
-
 def run_fixed(plant, name, kp, ki, ff, ref, keys):
-    """Rollouts of a fixed-gain controller: candidates (C,) x seeds (S,) -> traces (C, S, T).
-
-    One compiled function per (plant, controller), shared by every search and evaluation.
-    """
-    ff = ff if name in ("P+FF", "PI+FF") else None
-    return _fixed_fn(plant, name)(jnp.asarray(kp, float), jnp.asarray(ki, float), ff, ref, keys)
+    """Rollouts of a fixed-gain controller: candidates (C,) x seeds (S,) -> traces (C, S, T)."""
+    kp = jnp.asarray(kp, float)
+    ki = jnp.zeros_like(kp) if name in ("P", "P+FF") else jnp.asarray(ki, float)
+    ffw = jnp.asarray(1.0 if name in ("P+FF", "PI+FF") else 0.0)
+    return _fixed_fn(plant)(kp, ki, ffw, ff, ref, keys)
 
 
 def run_ac(plant, shape, cands, train_ref, eval_ref, n_train, keys):
     """Actor-critic: n_train episodes on train_ref, then one on eval_ref (learning on); last-trial traces (C, S, T)."""
+    n = len(next(iter(cands.values())))
     cj = {k: jnp.asarray(v, float) for k, v in cands.items() if k in AC_RANGES}
-    return _ac_fn(plant, shape, n_train)(cj, train_ref, eval_ref, keys)
+    cj |= {k: jnp.full(n, v, float) for k, v in AC_STUDY[shape].items()}
+    return _ac_fn(plant, n_train)(cj, train_ref, eval_ref, keys)
 
 
 def _cost(scores):

@@ -144,3 +144,21 @@ def test_actor_critic_frozen_when_not_learning():
 def test_rbf_product_grid_shape():
     f = C.rbf_features(jnp.zeros(2), jnp.linspace(-2, 2, 41), jnp.linspace(-1, 1, 41), 0.1, 0.05, "product")
     assert f.shape == (41 * 41,) and float(f.max()) == pytest.approx(1.0)
+
+
+def test_feedforward_controller_without_feedforward_is_exactly_pi():
+    """reproduce runs P and PI through FeedforwardPIController (ff_scale 0): commands must be bitwise equal."""
+    from softforce import model, signal
+
+    neural = model.SpongeModel.init(jax.random.key(0)).params
+    coeffs = signal.butterworth_coeffs(0.5, 125.0, 2)
+    ff, pi = C.FeedforwardPIController(), C.PIController()
+    pf = C.FeedforwardParams(kp_mps_per_n=1.3e-3, ki_mps_per_ns=7e-3, neural=neural, filter=coeffs, ff_scale=0.0, warmup_samples=0)
+    pp = C.PIParams(1.3e-3, 7e-3)
+    sf_, sp = ff.init(pf, None), pi.init(pp, None)
+    rng = np.random.default_rng(1)
+    for t in range(20):
+        inp = C.ControlInput.of(force_n=rng.normal(), force_ref_n=rng.normal(), z_m=1e-3 * rng.normal(), step=t)
+        sf_, vf = ff.step(pf, sf_, inp)
+        sp, vp = pi.step(pp, sp, inp)
+        assert float(vf) == float(vp)
