@@ -1,0 +1,73 @@
+"""Population actor-critic: many agents (hyperparameters x seeds) trained in one jit.
+
+Each agent trains ``n_train`` episodes on a force reference and is scored on the
+next one (learning on, as in the study). `sensitivity` ranks each hyperparameter by
+the Spearman correlation of its (log) value with the final MSE and bins the MSE by
+quartile of the hyperparameter.
+
+Examples:
+  >>> out = train_population(n_agents=4, n_samples=200, n_train=1)
+  >>> out["final_mse"].shape
+  (4,)
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import stats
+
+from . import trajectories as tr
+from .control import ActorCriticController
+from .errors import check_range
+from .plants import AxisPlant
+from .reproduce import AC_RANGES, AC_STUDY, _ac_params, ac_candidates
+from .rollout import rollout_trials
+
+__all__ = ["train_population", "sensitivity"]
+
+
+def train_population(n_agents: int = 1000, *, shape: str = "sinusoid", n_train: int = 2, n_samples: int = tr.EPISODE_SAMPLES,
+                     seed: int = 0, plant=None) -> dict:
+    """Train `n_agents` actor-critics with random hyperparameters (`AC_RANGES`) and seeds, one jit.
+
+    Returns:
+      dict of numpy arrays: each hyperparameter, ``final_mse`` (N^2, the scored episode),
+      ``failed`` (a health flag or protective stop in any episode).
+    """
+    check_range("n_agents", n_agents, 1, 10**7)
+    check_range("n_train", n_train, 0, 100)
+    plant = plant or AxisPlant()
+    pp = plant.default_params()
+    cands = ac_candidates(n_agents, seed)
+    ref = tr.study_force_reference(shape, "old", n_samples=n_samples)
+    refs = jax.tree_util.tree_map(lambda x: jnp.stack([x] * (n_train + 1)), ref)
+    weights = AC_STUDY[shape]
+    ctrl = ActorCriticController()
+
+    def one(c, key):
+        out = rollout_trials(plant, pp, ctrl, _ac_params(None, c | weights), key, force_refs=refs)
+        e = out.trace.force_ref_n[-1] - out.trace.force_n[-1]
+        return jnp.mean(e**2), jnp.bitwise_or.reduce(out.status) != 0
+
+    keys = jax.random.split(jax.random.key(seed), n_agents)
+    mse, failed = jax.jit(jax.vmap(one))({k: jnp.asarray(v, float) for k, v in cands.items()}, keys)
+    return {**cands, "final_mse": np.asarray(mse), "failed": np.asarray(failed)}
+
+
+def sensitivity(pop: dict) -> list[dict]:
+    """Per hyperparameter: Spearman rho with the final MSE, and the median MSE in each quartile of it."""
+    rows = []
+    mse = np.where(pop["failed"], np.nan, pop["final_mse"])
+    ok = np.isfinite(mse)
+    for name in AC_RANGES:
+        x = np.asarray(pop[name])
+        rho = stats.spearmanr(x[ok], mse[ok]).statistic if ok.sum() > 2 else float("nan")
+        q = np.quantile(x, [0, 0.25, 0.5, 0.75, 1.0])
+        bins = np.clip(np.searchsorted(q, x, side="right") - 1, 0, 3)
+        med = [float(np.nanmedian(mse[bins == b])) if np.any(ok & (bins == b)) else float("nan") for b in range(4)]
+        fail = [float(np.mean(pop["failed"][bins == b])) for b in range(4)]
+        rows.append({"hyperparameter": name, "spearman_rho": float(rho), "median_mse_by_quartile": med,
+                     "failed_fraction_by_quartile": fail})
+    return rows
