@@ -159,6 +159,7 @@ def write_collected(out_dir, logs: dict, cfg: CollectConfig) -> Path:
         "source": f"softforce collect ({cfg.plant} plant)",
         "plant": cfg.plant,
         "sponge": to_dict_params(make_plant(cfg.plant).default_params().contact),
+        "preload_depth_m": float(make_plant(cfg.plant).default_params().preload_depth_m),
         "stiffness_scale": logs["stiffness_scale"].tolist(),
         "families": [FAMILIES[int(f)] for f in logs["family"]],
         "status": logs["status"].tolist(),
