@@ -68,3 +68,32 @@ def test_reproduce_refuses_other_config(tiny_run, capsys):
 def test_console_script_entry_point():
     r = subprocess.run([sys.executable, "-m", "softforce.cli", "info"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
+
+
+def test_reproduce_killed_midway_resumes_to_the_same_results(tiny_run, tmp_path):
+    """SIGKILL a tiny reproduce once its first stages are done; the rerun resumes and matches an uninterrupted run."""
+    import os
+    import signal as sig
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-u", "-m", "softforce.cli", "reproduce", "--out", str(out), "--scale", "tiny"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        for line in proc.stdout:
+            if line.startswith("[tune] ..."):
+                os.kill(proc.pid, sig.SIGKILL)
+                break
+    finally:
+        proc.wait(timeout=120)
+    assert not (out / "results.json").exists()
+    assert main(["reproduce", "--out", str(out), "--scale", "tiny"]) == 0
+    a = json.loads((out / "results.json").read_text())
+    b = json.loads((tiny_run / "results.json").read_text())
+    a.pop("timings_s"), b.pop("timings_s")
+    assert a == b
+
+
+def test_collect_is_deterministic(tmp_path):
+    for name in ("a", "b"):
+        assert main(["collect", "--out", str(tmp_path / name), "--trials", "2", "--samples", "300", "--seed", "5"]) == 0
+    assert (tmp_path / "a" / "logs.csv").read_bytes() == (tmp_path / "b" / "logs.csv").read_bytes()
