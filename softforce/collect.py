@@ -154,12 +154,13 @@ def write_collected(out_dir, logs: dict, cfg: CollectConfig) -> Path:
 
     n_trials, n = logs["z"].shape
     path = Path(out_dir) / "logs.csv"
+    plant_params = make_plant(cfg.plant).default_params()
     meta = {
         "sample_rate_hz": 125.0,
         "source": f"softforce collect ({cfg.plant} plant)",
         "plant": cfg.plant,
-        "sponge": to_dict_params(make_plant(cfg.plant).default_params().contact),
-        "preload_depth_m": float(make_plant(cfg.plant).default_params().preload_depth_m),
+        "sponge": to_dict_params(plant_params.contact),
+        "preload_depth_m": float(plant_params.preload_depth_m),
         "stiffness_scale": logs["stiffness_scale"].tolist(),
         "families": [FAMILIES[int(f)] for f in logs["family"]],
         "status": logs["status"].tolist(),

@@ -36,7 +36,7 @@ def check_range(name: str, value, low=None, high=None, *, low_inclusive=True, hi
       >>> check_range("dt_s", -1.0, 0.0, None, low_inclusive=False)
       Traceback (most recent call last):
       ...
-      softforce.errors.UsageError: dt_s must be > 0 (got -1.0)
+      softforce.errors.UsageError: dt_s must be > 0.0 (got -1.0)
     """
     import numpy as np
     import jax
@@ -46,19 +46,13 @@ def check_range(name: str, value, low=None, high=None, *, low_inclusive=True, hi
     arr = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(arr)):
         raise UsageError(f"{name} must be finite (got {_fmt(arr)})")
-    lo_txt = hi_txt = None
-    if low is not None:
-        bad = arr < low if low_inclusive else arr <= low
-        lo_txt = f"{'>=' if low_inclusive else '>'} {low}"
-        if np.any(bad):
-            raise UsageError(f"{name} must be {_range_txt(lo_txt, low, high, low_inclusive, high_inclusive)} (got {_fmt(arr)})")
-    if high is not None:
-        bad = arr > high if high_inclusive else arr >= high
-        if np.any(bad):
-            raise UsageError(f"{name} must be {_range_txt(hi_txt, low, high, low_inclusive, high_inclusive)} (got {_fmt(arr)})")
+    bad_low = low is not None and np.any(arr < low if low_inclusive else arr <= low)
+    bad_high = high is not None and np.any(arr > high if high_inclusive else arr >= high)
+    if bad_low or bad_high:
+        raise UsageError(f"{name} must be {_range_txt(low, high, low_inclusive, high_inclusive)} (got {_fmt(arr)})")
 
 
-def _range_txt(_, low, high, li, hi):
+def _range_txt(low, high, li, hi):
     if low is not None and high is not None:
         return f"in {'[' if li else '('}{low}, {high}{']' if hi else ')'}"
     if low is not None:

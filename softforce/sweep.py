@@ -60,6 +60,7 @@ from .config import to_dict
 from .control import PController, PIController, PIParams, PParams
 from .errors import UsageError, check_range
 from .plants.base import STATUS_PROTECTIVE_STOP, describe_status
+from .reproduce import KI_RANGE, KP_RANGE  # the project's one declared gain search range
 from .rollout import SafetyLimits, rollout
 
 __all__ = [
@@ -94,8 +95,6 @@ METRICS = (
 _INT_METRICS = ("settled_steps", "contact_losses", "status", "stop_step")
 _SWEPT = ("kp", "ki", "reference", "stiffness_scale", "recovery_scale", "seed")
 
-KP_RANGE = (1e-5, 1e-2)
-KI_RANGE = (1e-4, 1e-1)
 
 
 def _log_grid(lo: float, hi: float, n: int) -> tuple[float, ...]:
