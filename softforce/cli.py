@@ -43,6 +43,8 @@ def _subcommands():
         ("sweep", "sweep", "evaluate a grid of gains x references x sponges x seeds"),
         ("tune", "tune", "gradient-based tuning of controller gains through the simulator"),
         ("identify", "identify", "fit the contact model's physical parameters to a log"),
+        ("robustness", "robust", "evaluate controllers over a distribution of sponges, latencies and noise"),
+        ("render", "render", "render a rollout offscreen to MP4 or GIF with a force trace"),
     ]:
         try:
             mod = __import__(f"softforce.{modname}", fromlist=["add_arguments", "main"])
