@@ -301,8 +301,10 @@ def rbf_features(x, centres_e, centres_i, width_e, width_i, kind: str = "separab
 
     Args:
       x: state [e (N), integral of e (N s)], shape (2,).
-      centres_e, centres_i: centres along each axis, shape (n,).
-      width_e, width_i: standard deviations (B = diag(width_e^2, width_i^2)).
+      centres_e: centres along the error axis (N), shape (n,).
+      centres_i: centres along the integral axis (N s), shape (n,).
+      width_e: standard deviation along the error axis (N); B = diag(width_e^2, width_i^2).
+      width_i: standard deviation along the integral axis (N s).
       kind: ``"separable"`` (2n features: one 1-D RBF per axis, concatenated) or
         ``"product"`` (n^2 features on the product grid).
 

@@ -618,7 +618,8 @@ def trial_features(z_m, fz_n, sample_rate_hz: float, cutoff_hz: float = FILTER_C
       z_m: raw tool position (m), shape (n,).
       fz_n: raw force (N), shape (n,).
       sample_rate_hz: sample rate (Hz).
-      cutoff_hz, order: the zero-phase Butterworth low-pass applied to both.
+      cutoff_hz: cutoff (Hz) of the zero-phase Butterworth low-pass applied to both.
+      order: order of that low-pass.
 
     Returns:
       ``(X, y, z_filt, fz_filt)``: X of shape (n - 2, 3) with rows
@@ -662,7 +663,8 @@ def make_dataset(
       seed: seed of the split.
       test_fraction: fraction of samples held out for test, in (0, 1).
       val_fraction: fraction of the remaining samples for validation, in (0, 1).
-      cutoff_hz, filter_order: the zero-phase low-pass of position and force.
+      cutoff_hz: cutoff (Hz) of the zero-phase low-pass of position and force.
+      filter_order: order of that low-pass.
       drop_contact_lost: drop samples flagged ``contact_lost`` (logs without the
         column keep all samples).
 

@@ -29,7 +29,10 @@ def check_range(name: str, value, low=None, high=None, *, low_inclusive=True, hi
     Args:
       name: field name used in the message, e.g. ``"HystereticSponge.k_eq_n_per_m"``.
       value: scalar or array-like.
-      low, high: bounds; ``None`` for unbounded.
+      low: lower bound; ``None`` for unbounded.
+      high: upper bound; ``None`` for unbounded.
+      low_inclusive: whether `low` itself is allowed.
+      high_inclusive: whether `high` itself is allowed.
 
     Examples:
       >>> check_range("dt_s", 0.008, 0.0, None, low_inclusive=False)

@@ -118,13 +118,15 @@ def rollout(
     Args:
       plant: `AxisPlant` or `MJXPlant`.
       plant_params: `PlantParams` (a pytree; vmap it for domain randomisation).
-      controller: a `softforce.control` controller; ctrl_params its parameter pytree.
+      controller: a `softforce.control` controller.
+      ctrl_params: the controller's parameter pytree (e.g. `PIParams`).
       key: PRNG key (plant sensors and controller exploration).
       force_ref: force reference (`trajectories.Reference`, N and N/s), or None.
       position_ref: position reference (m and m/s), or None (compliance controller).
       n_steps: samples (default: the reference's length).
       safety: `SafetyLimits` (static).
-      plant_state, ctrl_state: continue from these instead of a fresh reset/init.
+      plant_state: continue from this `PlantState` instead of a fresh reset.
+      ctrl_state: continue from this controller state instead of a fresh init.
 
     Returns:
       `RolloutResult`.
@@ -200,7 +202,14 @@ def rollout_trials(
     memory and the arm's pose carry over.
 
     Args:
-      force_refs / position_refs: references with a leading trial axis, value shape (n_trials, T).
+      plant: `AxisPlant` or `MJXPlant`.
+      plant_params: `PlantParams`.
+      controller: a `softforce.control` controller.
+      ctrl_params: the controller's parameter pytree.
+      key: PRNG key.
+      force_refs: force references (N) with a leading trial axis, value shape (n_trials, T), or None.
+      position_refs: position references (m) with a leading trial axis, value shape (n_trials, T), or None.
+      safety: `SafetyLimits` (static).
 
     Returns:
       `RolloutResult` whose trace has shape (n_trials, T); states are the last trial's.

@@ -57,6 +57,7 @@ from . import metrics as metrics_lib
 from . import trajectories as tr
 from ._io import OutputLock, atomic_savefig, atomic_write_bytes, atomic_write_json, atomic_write_text, write_manifest
 from .config import to_dict
+from .contact import scaled_sponge as _scaled_sponge  # the sponge scales (moved to contact; the old name stays for importers)
 from .control import PController, PIController, PIParams, PParams
 from .errors import UsageError, check_range
 from .plants.base import STATUS_PROTECTIVE_STOP, describe_status
@@ -234,14 +235,6 @@ def sweep_points(cfg: SweepConfig) -> dict[str, np.ndarray]:
 # The jitted, vmapped, sharded evaluation
 
 
-def _scaled_sponge(law, stiffness_scale, recovery_scale):
-    return law.replace(
-        k_eq_n_per_m=law.k_eq_n_per_m * stiffness_scale,
-        k_branch_n_per_m=law.k_branch_n_per_m * stiffness_scale,
-        tau_branch_s=law.tau_branch_s * recovery_scale,
-    )
-
-
 def make_evaluator(cfg: SweepConfig, plant=None, plant_params=None, safety: SafetyLimits = SafetyLimits(), devices=None):
     """The sweep's one jitted function and its input sharding.
 
@@ -405,7 +398,9 @@ def run_sweep(
     Args:
       out_dir: output folder; a rerun with the same `cfg` skips finished chunks.
       cfg: the `SweepConfig`.
-      plant, plant_params, safety: see `make_evaluator`.
+      plant: see `make_evaluator`.
+      plant_params: see `make_evaluator`.
+      safety: see `make_evaluator`.
       progress: show a tqdm bar over the chunks.
       plots: write the heatmap PNGs.
       log: where one-line messages go.

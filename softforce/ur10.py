@@ -160,8 +160,10 @@ def hold_pose_twist(tip_pos, tip_mat, start_pos, start_mat, v_down_mps, gain_pos
     """The tool twist that presses along world -z while holding x, y and orientation.
 
     Args:
-      tip_pos: tool-tip position (3,) in world (m); tip_mat: its rotation (3, 3).
-      start_pos, start_mat: the pose held (the trial-start pose).
+      tip_pos: tool-tip position (3,) in world (m).
+      tip_mat: its rotation matrix (3, 3).
+      start_pos: position held (3,) in world (m), the trial-start position.
+      start_mat: rotation held (3, 3), the trial-start orientation.
       v_down_mps: commanded tool speed along world -z (m/s, positive presses down).
       gain_pos_per_s: P gain on the x/y drift (1/s).
       gain_rot_per_s: P gain on the orientation error (1/s).

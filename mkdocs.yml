@@ -1,0 +1,135 @@
+site_name: softforce
+site_description: Differentiable MuJoCo MJX simulation and data-driven force control of a UR10 pressing into a sponge
+docs_dir: docs
+site_dir: site
+strict: true
+# Pages are linked relative to each other; the site works from a folder or a server.
+use_directory_urls: false
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - navigation.indexes
+    - content.code.copy
+    - search.highlight
+  palette:
+    - scheme: default
+      toggle:
+        icon: material/brightness-7
+        name: dark mode
+    - scheme: slate
+      toggle:
+        icon: material/brightness-4
+        name: light mode
+
+validation:
+  nav:
+    omitted_files: warn
+    not_found: warn
+    absolute_links: warn
+  links:
+    not_found: warn
+    anchors: warn
+    absolute_links: warn
+    unrecognized_links: warn
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - md_in_html
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.details
+  - pymdownx.superfences
+  - pymdownx.highlight:
+      anchor_linenums: true
+  - pymdownx.inlinehilite
+  - pymdownx.arithmatex:
+      generic: true
+
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            docstring_options:
+              # Types live in the names and docstrings (units), not in annotations everywhere.
+              warn_missing_types: false
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: true
+            show_symbol_type_heading: true
+            show_symbol_type_toc: true
+            members_order: source
+            filters: ["!^_"]
+            show_if_no_docstring: false
+            separate_signature: true
+            show_signature_annotations: false
+            merge_init_into_class: true
+            docstring_section_style: table
+            heading_level: 2
+
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Concepts:
+      - Conventions, contact, controllers, metrics: concepts.md
+      - "Plants: the UR10 in MJX and the axis plant": plants.md
+      - The neural sponge model: neural_model.md
+  - How-tos:
+      - Train on your own robot logs: howto/train-on-your-logs.md
+      - Run a gain sweep: howto/gain-sweep.md
+      - Tune gains by gradient: howto/tune.md
+      - Identify a sponge: howto/identify.md
+      - On a GPU, several GPUs or hosts: howto/gpu-and-multi-gpu.md
+  - The study in simulation:
+      - Reproduction: reproduction.md
+      - "Tables: paper scale, H200": results/reproduce_paper_h200_tables.md
+      - "Tables: CPU run": results/reproduce_cpu_tables.md
+  - Beyond the study:
+      - Sweeps, tuning, identification, population: beyond.md
+      - "Population actor-critic, CPU": results/population_ac_cpu.md
+  - Performance: performance.md
+  - Dependencies: dependencies.md
+  - API reference:
+      - api/index.md
+      - Physics:
+          - Contact laws: api/contact.md
+          - Plants: api/plants.md
+          - Sensors and faults: api/sensors.md
+          - UR10: api/ur10.md
+      - Signals and data:
+          - References: api/trajectories.md
+          - Filters: api/signal.md
+          - Logs and datasets: api/data.md
+          - Data collection: api/collect.md
+      - Neural model:
+          - Model: api/model.md
+          - Training job: api/train.md
+      - Control:
+          - Controllers: api/control.md
+          - Closed loop: api/rollout.md
+          - Metrics: api/metrics.md
+          - Real-time loop: api/online.md
+      - Experiments:
+          - The study: api/reproduce.md
+          - Sweeps: api/sweep.md
+          - Gradient tuning: api/tune.md
+          - Identification: api/identify.md
+          - Population actor-critic: api/population.md
+      - Infrastructure:
+          - Command line: api/cli.md
+          - Configuration: api/config.md
+          - Errors: api/errors.md
+          - Assets: api/assets.md
