@@ -191,7 +191,8 @@ class FeedforwardParams:
     off during the filter's warm-up (the first `warmup_samples` samples).
 
     Attributes:
-      kp_mps_per_n, ki_mps_per_ns: feedback gains (ki = 0 gives P+FF).
+      kp_mps_per_n: proportional gain (m/s per N).
+      ki_mps_per_ns: integral gain (m/s per N s); 0 gives P+FF.
       ff_scale: feedforward weight (1 in the study).
       neural: the neural model's pytree (`softforce.model.NeuralParams`).
       filter: online low-pass coefficients (`softforce.signal` coefficients pytree).
@@ -331,14 +332,20 @@ class ActorCriticParams:
     `decay_samples` (samples counted over all trials, so training episodes carry over).
 
     Attributes:
-      actor_lr, critic_lr: learning rates alpha_a, alpha_c.
-      gamma: discount; lam: eligibility-trace decay lambda.
-      q11, q22, r: reward weights (<= 0).
-      explore_var: final exploration variance ((m/s)^2); explore_var_init: initial.
+      actor_lr: actor learning rate alpha_a.
+      critic_lr: critic learning rate alpha_c.
+      gamma: discount.
+      lam: eligibility-trace decay lambda.
+      q11: reward weight of e^2 (per N^2, <= 0).
+      q22: reward weight of (int e)^2 (per (N s)^2, <= 0).
+      r: reward weight of u^2 (per (m/s)^2, <= 0).
+      explore_var: final exploration variance ((m/s)^2).
+      explore_var_init: initial exploration variance ((m/s)^2).
       lr_boost: initial learning-rate multiplier (>= 1).
       decay_samples: decay time constant of exploration and learning rates (samples).
       learn: 1.0 keeps learning (online), 0.0 freezes the weights.
-      actor_w, critic_w: initial weights psi and theta (m/s and reward units per feature).
+      actor_w: initial actor weights psi (m/s per feature).
+      critic_w: initial critic weights theta (reward units per feature).
     """
 
     actor_lr: jax.Array = 1e-4
@@ -382,7 +389,8 @@ class ActorCriticController(Controller):
 
     Attributes:
       n_centres: RBF centres per axis (41 in the study).
-      error_range_n, integral_range_ns: spans of the centres.
+      error_range_n: (low, high) span of the error centres (N).
+      integral_range_ns: (low, high) span of the integral centres (N s).
       features: ``"separable"`` (default) or ``"product"``.
       max_speed_mps: clamp on the actor's output (the study's |v| < 0.05 m/s).
     """

@@ -526,8 +526,13 @@ class TrialSignals:
     """Raw and filtered signals of one trial (for plots and checks).
 
     Attributes:
-      source: the log it came from; trial_id: its trial id.
-      t: time (s); z_raw, z_filt: position (m); fz_raw, fz_filt: force (N);
+      source: the log it came from.
+      trial_id: its trial id.
+      t: time (s).
+      z_raw: raw position (m).
+      fz_raw: raw force (N).
+      z_filt: filtered position (m).
+      fz_filt: filtered force (N).
       contact_lost: flags or None.
     """
 
@@ -550,12 +555,16 @@ class Dataset:
       y: target velocity (m/s), shape (N,), float64.
       group: index into `trials` of each sample, shape (N,).
       sample: the sample's row index within its trial, shape (N,).
-      train_idx, val_idx, test_idx: sorted indices of the three splits.
+      train_idx: sorted indices of the training split.
+      val_idx: sorted indices of the validation split.
+      test_idx: sorted indices of the test split.
       x_scaler: `Scaler` of X fitted on the training split.
       y_scaler: `Scaler` of y fitted on the training split (m/s).
       trials: `TrialSignals` of every trial.
       sample_rate_hz: the logs' sample rate (Hz).
-      seed, test_fraction, val_fraction: how the split was drawn.
+      seed: seed of the split.
+      test_fraction: fraction of all samples in the test split.
+      val_fraction: fraction of the rest in the validation split.
     """
 
     X: np.ndarray
@@ -762,7 +771,8 @@ def synthetic_log(
       seed: seed of the trajectories and the noise.
       sample_rate_hz: sample rate (Hz).
       rest_depth_m: tool depth (m) at z = 0.
-      force_noise_n: force noise std (N); force_resolution_n: quantisation step (N).
+      force_noise_n: force noise std (N).
+      force_resolution_n: force quantisation step (N).
       position_noise_m: position noise std (m).
 
     Returns:

@@ -144,12 +144,15 @@ class IdentifyResult:
       law: the fitted contact law (a `softforce.contact` pytree).
       params: physical parameters (floats or lists): the law's fields and ``preload_depth_m``.
       preload_source: ``"fit"``, ``"sidecar"`` or ``"given"``.
-      rmse_fit_n, rmse_holdout_n: force RMSE (N) of the fitted model on the fitted and the
-        held-out samples (NaN without a hold-out).
-      initial_rmse_fit_n, initial_rmse_holdout_n: the same for the starting guess.
+      rmse_fit_n: force RMSE (N) of the fitted model on the fitted samples.
+      rmse_holdout_n: force RMSE (N) of the fitted model on the held-out samples (NaN
+        without a hold-out).
+      initial_rmse_fit_n: `rmse_fit_n` of the starting guess (N).
+      initial_rmse_holdout_n: `rmse_holdout_n` of the starting guess (N).
       loss_history: loss (N^2) per optimiser step (Adam, then L-BFGS).
       wall_s: fitting time (s), compilation included.
-      n_fit, n_holdout: samples fitted and held out.
+      n_fit: samples fitted.
+      n_holdout: samples held out.
       std_errors: approximate standard errors of the fitted parameters from the
         Gauss-Newton covariance ``s^2 (J^T J)^-1`` at the fit (J: the residual's Jacobian in
         the fitted log-parameters, s^2: the residual variance): relative for every

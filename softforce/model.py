@@ -142,8 +142,10 @@ class NeuralParams:
     Attributes:
       kernels: weight matrices, layer by layer, shapes (3, 32), (32, 32), (32, 1).
       biases: bias vectors, shapes (32,), (32,), (1,).
-      x_mean, x_scale: input standardisation [N, m, m], shape (3,).
-      y_mean, y_scale: target standardisation (m/s), shape ().
+      x_mean: input mean [N, m, m], shape (3,).
+      x_scale: input standard deviation [N, m, m], shape (3,).
+      y_mean: target mean (m/s), shape ().
+      y_scale: target standard deviation (m/s), shape ().
     """
 
     kernels: tuple
@@ -224,14 +226,16 @@ class TrainConfig:
         (each epoch reshuffles, so every sample is used).
       learning_rate: Adamax learning rate (1e-3).
       lr_decay: Keras time decay: lr / (1 + lr_decay * iteration) (1e-4).
-      b1, b2: Adamax moment decays (0.9, 0.999).
+      b1: Adamax first-moment decay (0.9).
+      b2: Adamax second-moment decay (0.999).
       seed: seed of the weights, the shuffling and the data split.
       val_fraction: fraction of the non-test samples used for validation (0.2).
       test_fraction: fraction of all samples held out for test (0.2).
       hidden: hidden layer widths ((32, 32)).
       scale_target: standardise the target velocity (True; the study did not, see
         the module docstring).
-      cutoff_hz, filter_order: the zero-phase low-pass of position and force (0.5 Hz, 2).
+      cutoff_hz: cutoff (Hz) of the zero-phase low-pass of position and force (0.5).
+      filter_order: order of that low-pass (2).
       drop_contact_lost: drop samples flagged contact_lost from the dataset (False).
       chunk_epochs: epochs per jitted chunk in `softforce.train.run_train` (progress,
         resumption); does not change the results.

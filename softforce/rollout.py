@@ -51,11 +51,16 @@ class Trace:
     """Signals of a rollout, one entry per control sample (index t: what the controller saw at t).
 
     Attributes:
-      force_n: measured force (N); force_ref_n: reference force (N).
-      z_m: measured position (m); z_ref_m: reference position (m).
+      force_n: measured force (N).
+      force_ref_n: reference force (N).
+      z_m: measured position (m).
+      z_ref_m: reference position (m).
       v_cmd_mps: commanded velocity after the clamp (m/s).
-      force_true_n, depth_m, surface_m: ground truth of the simulator.
-      contact: tool touching the sponge; stopped: protective stop active.
+      force_true_n: true contact force of the simulator (N).
+      depth_m: true tool depth below the undeformed sponge top (m).
+      surface_m: true depth of the sponge surface (m).
+      contact: tool touching the sponge.
+      stopped: protective stop active.
       status: plant health bit field (sticky).
     """
 
@@ -78,7 +83,8 @@ class RolloutResult:
 
     Attributes:
       trace: the `Trace`.
-      plant_state, ctrl_state: final states (continue a trial, or start the next on the same sponge).
+      plant_state: final `PlantState` (continue a trial, or start the next on the same sponge).
+      ctrl_state: final controller state.
       status: plant health bits | STATUS_PROTECTIVE_STOP if the force limit tripped.
       first_bad_step: first sample of a health flag (-1: none).
       stop_step: sample of the protective stop (-1: none).

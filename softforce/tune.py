@@ -100,10 +100,12 @@ class TuneConfig:
       learning_rate: Adam's initial step (in log-gain units); decays by cosine to
         ``final_lr_fraction`` of it.
       final_lr_fraction: in (0, 1].
-      b1, b2: Adam's moment decays.
+      b1: Adam's first-moment decay.
+      b2: Adam's second-moment decay.
       clip_norm: global gradient-norm clip.
-      init_kp, init_ki: initial gains (m/s per N, m/s per N s); default the geometric
-        centre of the study's declared search ranges.
+      init_kp: initial kp (m/s per N); default the geometric centre of the study's
+        declared search range.
+      init_ki: initial ki (m/s per N s); default as `init_kp`.
       init_ff_scale: initial feedforward weight (with a model).
       tune_ff_scale: also tune the feedforward weight (with a model).
       stiffness_range: (low, high) of the sponge stiffness scale, drawn log-uniformly per

@@ -156,7 +156,8 @@ class PlantState:
       physics: the arm's state (axis: `AxisPhysics`; MJX: `mjx.Data` and servo state).
       contact: state of the contact law.
       cmd_buffer: ring buffer of commanded velocities (m/s) for the latency.
-      force_zero_n, z_zero_m: sensor offsets taken at trial start.
+      force_zero_n: force offset taken at trial start (N).
+      z_zero_m: position offset taken at trial start (m).
       last_force_n: the last force reading (N), repeated on a dropout.
       step: control sample index within the trial.
       key: PRNG key of the sensor noise and faults.
