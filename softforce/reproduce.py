@@ -12,7 +12,8 @@ finished stages):
    search over declared ranges; each candidate trains two episodes then is scored on a third.
 5. ``evaluate``: held-out seeds, old and new references, gains unchanged; the actor-critic
    trains two episodes on the old reference and keeps learning while evaluated.
-6. ``report``: ``results.json``, ``tables.md``, PNG plots and a one-screen summary.
+6. ``report``: ``results.json``, ``tables.md``, PNG plots, a one-screen summary and every tuned
+   controller saved under ``controllers/`` (`softforce.online.load_controller`).
 """
 
 from __future__ import annotations
@@ -419,9 +420,25 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     atomic_write_text(out / "tables.md", tables_markdown(results))
     traces = dict(np.load(traces_path))
     _plots(out, results, traces)
+    # Every tuned controller, ready for softforce.online.load_controller (docs/robot.md). The
+    # actor-critic carries its tuned hyperparameters; its weights start at zero and learn online.
+    from .control import PController, PIController, PIParams, PParams
+    from .online import save_controller
+
+    for shape in SHAPES:
+        for name in ("P", "PI", "P+FF", "PI+FF"):
+            g = gains[f"{name}/{shape}"]
+            kp, ki = g["kp_mps_per_n"], g["ki_mps_per_ns"]
+            ctrl, params = {"P": (PController(), PParams(kp)), "PI": (PIController(), PIParams(kp, ki))}.get(
+                name, (FeedforwardPIController(), FeedforwardParams(kp, ki, ff["neural"], ff["filter"])))
+            save_controller(out / "controllers" / f"{name.replace('+', '_')}_{shape}", ctrl, params,
+                            meta={"tuned_on": f"{shape} (old)", "tune_plant": cfg.tune_plant, "cost": g["cost"]})
+        save_controller(out / "controllers" / f"AC_{shape}", ActorCriticController(), _ac_params(shape, ac_best[shape]),
+                        meta={"tuned_on": f"{shape} (old)", "tune_plant": cfg.tune_plant, "cost": ac_best[shape]["cost"],
+                              "train_episodes_before_evaluation": cfg.ac_train_trials})
     summary = summary_text(results)
     log(summary)
-    log(f"total {time.time() - t_start:.1f} s this run; outputs in {out}/ (results.json, tables.md, *.png)")
+    log(f"total {time.time() - t_start:.1f} s this run; outputs in {out}/ (results.json, tables.md, *.png, controllers/)")
     return results
 
 
