@@ -35,3 +35,149 @@ def test_actor_critic_learning_switch():
     learning = OnlineController(ctrl, ActorCriticParams(actor_lr=1e-9), learn=True)
     run(SimulatedRobot(seed=1), learning, REF)
     assert not np.array_equal(np.asarray(learning.state.critic_w), w0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Saved controllers: a fresh process resumes bit for bit
+
+import json  # noqa: E402
+import os  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+import pytest  # noqa: E402
+
+from softforce import model, signal  # noqa: E402
+from softforce.control import FeedforwardParams, FeedforwardPIController  # noqa: E402
+from softforce.data import Scaler  # noqa: E402
+from softforce.errors import UsageError  # noqa: E402
+from softforce.online import load_controller, save_controller  # noqa: E402
+
+RESUME = """
+import json, sys
+import numpy as np
+from softforce.online import load_controller
+for case in json.loads(sys.argv[1]):
+    ctrl = load_controller(case["dir"])
+    x = np.load(case["inputs"])
+    t0 = ctrl.t
+    v = np.array([ctrl.step(*row) for row in x])
+    np.save(case["out"], v)
+    print(case["dir"], t0, ctrl.t)
+"""
+
+
+def _inputs(seed, n):
+    """A recorded measurement sequence: force (N), z (m), force reference (N)."""
+    rng = np.random.default_rng(seed)
+    f = 2.0 + 0.5 * rng.standard_normal(n)
+    z = 1e-3 * np.cumsum(rng.standard_normal(n)) / np.sqrt(n)
+    return np.stack([f, z, np.full(n, 3.0)], axis=1)
+
+
+def _ff_controller():
+    neural = model.SpongeModel.init(
+        jax.random.key(3),
+        x_scaler=Scaler(mean=np.array([3.0, 2e-3, 2e-3]), scale=np.array([1.5, 1e-3, 1e-3])),
+        y_scaler=Scaler(mean=np.array(1e-4), scale=np.array(2e-3)),
+    ).params
+    params = FeedforwardParams(1e-3, 1e-2, neural, signal.butterworth_coeffs(0.5, 125.0, 2), warmup_samples=40)
+    return OnlineController(FeedforwardPIController(), params)
+
+
+def _ac_controller():
+    params = ActorCriticParams(actor_lr=1e-9, critic_lr=1e-4, explore_var=1e-6, explore_var_init=1e-5, lr_boost=3.0)
+    return OnlineController(ActorCriticController(), params, seed=5, learn=True)
+
+
+@pytest.fixture(scope="module")
+def resumed(tmp_path_factory):
+    """PI+FF saved mid-warm-up (t = 25 of 40) and a learning actor-critic, each continued here and in a fresh process."""
+    root = tmp_path_factory.mktemp("saved")
+    cases, here = [], {}
+    for name, make in [("ff", _ff_controller), ("ac", _ac_controller)]:
+        ctrl = make()
+        for row in _inputs(0, 25):
+            ctrl.step(*row)
+        save_controller(root / name, ctrl)
+        x = _inputs(1, 40)
+        np.save(root / f"{name}_x.npy", x)
+        here[name] = (np.array([ctrl.step(*row) for row in x]), ctrl)
+        cases.append({"dir": str(root / name), "inputs": str(root / f"{name}_x.npy"), "out": str(root / f"{name}_v.npy")})
+    proc = subprocess.run([sys.executable, "-c", RESUME, json.dumps(cases)], capture_output=True, text=True,
+                          env=os.environ.copy(), timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    there = {name: np.load(root / f"{name}_v.npy") for name in here}
+    return root, here, there, proc.stdout
+
+
+@pytest.mark.parametrize("name", ["ff", "ac"])
+def test_saved_controller_resumes_bitwise_in_a_fresh_process(resumed, name):
+    root, here, there, stdout = resumed
+    v_here, ctrl = here[name]
+    assert f"{root / name} 25 65" in stdout  # resumed at sample 25
+    np.testing.assert_array_equal(there[name], v_here)  # 0 ulp
+    assert np.any(v_here != 0)
+    if name == "ff":  # the feedforward switched on inside the compared window, at sample 40
+        assert float(np.asarray(ctrl.state.v_ff_mps)) != 0.0
+    else:  # learning went on: the critic's weights moved
+        assert np.any(np.asarray(ctrl.state.critic_w) != 0)
+
+
+def test_load_rebuilds_the_same_controller(resumed):
+    root, here, _, _ = resumed
+    ac = load_controller(root / "ac")
+    assert ac.t == 25 and float(ac.params.learn) == 1.0 and float(ac.params.lr_boost) == 3.0
+    frozen = load_controller(root / "ac", learn=False)
+    assert float(frozen.params.learn) == 0.0
+    ff = load_controller(root / "ff")
+    assert isinstance(ff.controller, FeedforwardPIController) and int(ff.params.warmup_samples) == 40
+    np.testing.assert_array_equal(np.asarray(ff.params.neural.x_scale), np.float32([1.5, 1e-3, 1e-3]))
+    assert (root / "ff" / "model" / "model.json").is_file()
+    doc = json.loads((root / "ff" / "controller.json").read_text())
+    assert doc["kind"] == "PI+FF" and doc["params"]["kp_mps_per_n"] == {"float": 1e-3} and doc["step"] == 25
+
+
+def _pi_saved(path):
+    ctrl = OnlineController(PIController(), PIParams(1e-3, 1e-2))
+    ctrl.step(1.0, 0.0, 3.0)
+    return save_controller(path, ctrl)
+
+
+@pytest.mark.parametrize("damage, match", [
+    (lambda d: __import__("shutil").rmtree(d), "does not exist"),
+    (lambda d: (d / "controller.json").unlink(), "controller.json is missing"),
+    (lambda d: (d / "controller.json").write_text("{not json"), "not readable JSON"),
+    (lambda d: _edit(d, format_version=2), "newer than this softforce reads"),
+    (lambda d: _edit(d, format_version="1"), "format_version must be an integer"),
+    (lambda d: _edit(d, kind="PID"), "unknown controller kind 'PID'"),
+    (lambda d: (d / "controller.npz").unlink(), "controller.npz is missing"),
+    (lambda d: (d / "controller.npz").write_bytes(b"garbage"), "does not match the checksum"),
+    (lambda d: _edit(d, params={"kp_mps_per_n": {"float": -1.0}, "ki_mps_per_ns": {"float": 0.01}}), "out of range"),
+    (lambda d: _edit(d, step=-3), "step must be an integer"),
+])
+def test_load_refuses_damaged_folders(tmp_path, damage, match):
+    d = _pi_saved(tmp_path / "pi")
+    damage(d)
+    with pytest.raises(UsageError, match=match) as e:
+        load_controller(d)
+    assert str(d) in str(e.value)
+
+
+def _edit(d, **changes):
+    doc = json.loads((d / "controller.json").read_text())
+    doc.update(changes)
+    (d / "controller.json").write_text(json.dumps(doc))
+
+
+def test_save_refuses_bad_input(tmp_path):
+    ctrl = OnlineController(PIController(), PIParams(1e-3, 1e-2))
+    with pytest.raises(UsageError, match="needs PIParams"):
+        save_controller(tmp_path / "x", PIController(), ActorCriticParams())
+    with pytest.raises(UsageError, match="do not pass params"):
+        save_controller(tmp_path / "x", ctrl, PIParams())
+    with pytest.raises(UsageError, match="JSON-ready"):
+        save_controller(tmp_path / "x", ctrl, meta={"bad": object()})
+    with pytest.raises(UsageError, match="must be <= 1.0|in \\[0.0, 1.0\\]"):
+        save_controller(tmp_path / "x", PIController(), PIParams(kp_mps_per_n=2.0))
+    assert not (tmp_path / "x" / "controller.json").exists()
