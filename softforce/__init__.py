@@ -8,11 +8,13 @@ The public API, re-exported from the modules where each concept lives:
 * controllers: `PController`, `PIController`, `FeedforwardPIController`, `ComplianceController`,
   `ActorCriticController` and their parameter pytrees
 * the closed loop: `rollout`, `rollout_trials`, `SafetyLimits`
+* the real-time loop: `OnlineController`, `save_controller`, `load_controller` (`softforce.online`);
+  robots `SimulatedRobot`, `RTDERobot` (`softforce.robot`)
 """
 
 __version__ = "0.1.0"
 
-from . import contact, control, metrics, signal, trajectories
+from . import contact, control, metrics, online, robot, signal, trajectories
 from .contact import HuntCrossley, HystereticSponge, KelvinVoigt, default_sponge, simulate_indentation
 from .control import (
     ActorCriticController,
@@ -28,7 +30,9 @@ from .control import (
     PParams,
 )
 from .errors import SoftforceError, UsageError
+from .online import OnlineController, load_controller, save_controller
 from .plants import AxisPlant, Observation, PlantParams, PlantState, describe_status, make_plant
+from .robot import RTDERobot, SimulatedRobot
 from .rollout import RolloutResult, SafetyLimits, rollout, rollout_trials
 from .sensors import FaultParams, SensorParams
 
@@ -56,25 +60,32 @@ __all__ = [
     "KelvinVoigt",
     "MJXPlant",
     "Observation",
+    "OnlineController",
     "PController",
     "PIController",
     "PIParams",
     "PParams",
     "PlantParams",
     "PlantState",
+    "RTDERobot",
     "RolloutResult",
     "SafetyLimits",
     "SensorParams",
+    "SimulatedRobot",
     "SoftforceError",
     "UsageError",
     "contact",
     "control",
     "default_sponge",
     "describe_status",
+    "load_controller",
     "make_plant",
     "metrics",
+    "online",
+    "robot",
     "rollout",
     "rollout_trials",
+    "save_controller",
     "signal",
     "simulate_indentation",
     "trajectories",
