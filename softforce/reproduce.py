@@ -31,18 +31,18 @@ import numpy as np
 from . import metrics as metrics_lib
 from . import trajectories as tr
 from ._io import OutputLock, atomic_write_json, atomic_write_text, write_manifest
-from .config import to_dict
+from .config import check_fields, from_args, to_dict
 from .control import (
     ActorCriticController,
     ActorCriticParams,
     FeedforwardParams,
     FeedforwardPIController,
 )
-from .errors import SoftforceError, UsageError
+from .errors import SoftforceError, UsageError, check_range
 from .plants import make_plant
 from .rollout import rollout, rollout_trials
 
-__all__ = ["ReproduceConfig", "SCALES", "reproduce", "add_arguments", "main", "CONTROLLERS"]
+__all__ = ["ReproduceConfig", "SCALES", "reproduce", "add_arguments", "config_from_args", "main", "CONTROLLERS"]
 
 CONTROLLERS = ("P", "PI", "P+FF", "PI+FF", "AC")
 SHAPES = ("sinusoid", "step")
@@ -92,10 +92,11 @@ class ReproduceConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if self.eval_seeds < 1 or self.tune_seeds < 1 or self.n_candidates < 1 or self.collect_trials < 1:
-            raise UsageError("collect_trials, n_candidates, tune_seeds and eval_seeds must be >= 1")
-        if self.epochs < 1:
-            raise UsageError(f"epochs must be >= 1 (got {self.epochs})")
+        check_fields(self)
+        for name, high in (("collect_trials", 100000), ("epochs", 10**6), ("n_candidates", 2**20), ("tune_seeds", 4096),
+                           ("eval_seeds", 4096), ("ac_train_trials", 100)):
+            check_range(f"ReproduceConfig.{name}", getattr(self, name), 1, high)
+        check_range("ReproduceConfig.seed", self.seed, 0, 2**32 - 2)
         for name in ("tune_plant", "eval_plant"):
             if getattr(self, name) not in ("axis", "mjx"):
                 raise UsageError(f"{name} must be 'axis' or 'mjx' (got {getattr(self, name)!r})")
@@ -104,7 +105,7 @@ class ReproduceConfig:
 SCALES = {
     "tiny": ReproduceConfig(scale="tiny", collect_trials=5, epochs=3, n_candidates=4, tune_seeds=1, eval_seeds=2, ac_train_trials=1),
     "cpu": ReproduceConfig(),
-    "paper": ReproduceConfig(scale="paper", collect_trials=64, epochs=300, n_candidates=1024, tune_seeds=8, eval_seeds=32, eval_plant="mjx"),
+    "paper": ReproduceConfig(scale="paper", collect_trials=18, epochs=300, n_candidates=1024, tune_seeds=8, eval_seeds=32, eval_plant="mjx"),
 }
 
 
@@ -151,24 +152,6 @@ def _ac_params(shape: str | None, c: dict) -> ActorCriticParams:
 
 def _reference(shape: str, which: str):
     return tr.study_force_reference(shape, which)
-
-
-def _scores(trace, status, shape: str):
-    """Per-rollout metrics (numpy) from a batch of traces (..., T)."""
-    f, r = np.asarray(trace.force_n), np.asarray(trace.force_ref_n)
-    mse = np.mean((r - f) ** 2, axis=-1)
-    out = {
-        "mse": mse,
-        "contact_losses": np.asarray(metrics_lib.count_events(~np.asarray(trace.contact), count_initial=False)),
-        "failed": np.asarray(status) != 0,
-    }
-    if shape == "step":
-        sm = _step_metrics_fn(f.shape[-1])(f.reshape(-1, f.shape[-1]), r.reshape(-1, r.shape[-1]))
-        lead = f.shape[:-1]
-        out["transition_samples"] = np.asarray(sm.transition_samples).reshape(lead + (-1,))
-        out["transition_mean"] = np.asarray(sm.transition_mean).reshape(lead)
-        out["steady_state_mse"] = np.asarray(sm.steady_state_mse).reshape(lead)
-    return out
 
 
 def _jit(fn):
@@ -231,12 +214,109 @@ def run_fixed(plant, name, kp, ki, ff, ref, keys):
     return _fixed_fn(plant)(kp, ki, ffw, ff, ref, keys)
 
 
-def run_ac(plant, shape, cands, train_ref, eval_ref, n_train, keys):
-    """Actor-critic: n_train episodes on train_ref, then one on eval_ref (learning on); last-trial traces (C, S, T)."""
+def _ac_candidate_arrays(shape, cands):
     n = len(next(iter(cands.values())))
     cj = {k: jnp.asarray(v, float) for k, v in cands.items() if k in AC_RANGES}
-    cj |= {k: jnp.full(n, v, float) for k, v in AC_STUDY[shape].items()}
-    return _ac_fn(plant, n_train)(cj, train_ref, eval_ref, keys)
+    return cj | {k: jnp.full(n, v, float) for k, v in AC_STUDY[shape].items()}
+
+
+def run_ac(plant, shape, cands, train_ref, eval_ref, n_train, keys):
+    """Actor-critic: n_train episodes on train_ref, then one on eval_ref (learning on); last-trial traces (C, S, T)."""
+    return _ac_fn(plant, n_train)(_ac_candidate_arrays(shape, cands), train_ref, eval_ref, keys)
+
+
+# Device-side scoring: the searches and the evaluation return per-rollout metrics only (and,
+# for the plots, the first seed's trace), so a paper-scale search never moves traces to the host.
+
+
+def _rollout_scores(trace, status, onsets):
+    """Metrics of one rollout (T,), on device; the step metrics are dropped on the host for sinusoids."""
+    f, r = trace.force_n, trace.force_ref_n
+    sm = metrics_lib.step_metrics(f, r, onsets)
+    return {
+        "mse": jnp.mean((r - f) ** 2),
+        "contact_losses": metrics_lib.count_events(~trace.contact, count_initial=False),
+        "failed": status != 0,
+        "transition_samples": sm.transition_samples,
+        "transition_mean": sm.transition_mean,
+        "steady_state_mse": sm.steady_state_mse,
+    }
+
+
+def _first_seed(trace, keep_trace):
+    return jax.tree_util.tree_map(lambda x: x[:, 0], trace) if keep_trace else None
+
+
+@functools.lru_cache(maxsize=None)
+def _fixed_cases_fn(plant, keep_trace: bool):
+    """Fixed-gain rollouts of cases (C,) that each have their own gains, feedforward weight and reference."""
+    ctrl = FeedforwardPIController()
+    pp = plant.default_params()
+    onsets = tr.study_step_onsets()
+
+    def one(kp_, ki_, ffw, ref, ff, key):
+        params = FeedforwardParams(kp_mps_per_n=kp_, ki_mps_per_ns=ki_, neural=ff["neural"], filter=ff["filter"], ff_scale=ffw)
+        out = rollout(plant, pp, ctrl, params, key, force_ref=ref)
+        return out.trace, _rollout_scores(out.trace, out.status, onsets)
+
+    def cases(kp, ki, ffw, refs, ff, keys):
+        f = jax.vmap(jax.vmap(one, in_axes=(None,) * 5 + (0,)), in_axes=(0, 0, 0, 0, None, None))
+        trace, scores = f(kp, ki, ffw, refs, ff, keys)
+        return scores, _first_seed(trace, keep_trace)
+
+    return _jit(cases)
+
+
+@functools.lru_cache(maxsize=None)
+def _ac_cases_fn(plant, n_train: int, keep_trace: bool):
+    """Actor-critic cases (C,), each with its hyperparameters, training and evaluation references."""
+    ctrl = ActorCriticController()
+    pp = plant.default_params()
+    onsets = tr.study_step_onsets()
+
+    def one(c, train_ref, eval_ref, key):
+        refs = jax.tree_util.tree_map(lambda a, b: jnp.stack([a] * n_train + [b]), train_ref, eval_ref)
+        out = rollout_trials(plant, pp, ctrl, _ac_params(None, c), key, force_refs=refs)
+        last = jax.tree_util.tree_map(lambda x: x[-1], out.trace)
+        return last, _rollout_scores(last, jnp.bitwise_or.reduce(out.status), onsets)
+
+    def cases(c, train_refs, eval_refs, keys):
+        trace, scores = jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0)), in_axes=(0, 0, 0, None))(c, train_refs, eval_refs, keys)
+        return scores, _first_seed(trace, keep_trace)
+
+    return _jit(cases)
+
+
+def _stack_refs(refs):
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *refs)
+
+
+def _fixed_case_arrays(jobs):
+    """jobs: [(controller name, kp array, ki array, reference)] -> concatenated case arrays."""
+    kp, ki, ffw, refs = [], [], [], []
+    for name, kp_, ki_, ref in jobs:
+        kp_ = np.asarray(kp_, float)
+        kp.append(kp_)
+        ki.append(np.zeros_like(kp_) if name in ("P", "P+FF") else np.asarray(ki_, float))
+        ffw.append(np.full(kp_.shape, 1.0 if name in ("P+FF", "PI+FF") else 0.0))
+        refs += [ref] * len(kp_)
+    return jnp.asarray(np.concatenate(kp)), jnp.asarray(np.concatenate(ki)), jnp.asarray(np.concatenate(ffw)), _stack_refs(refs)
+
+
+def _host_scores(scores, shape, lo, hi):
+    """Rows lo:hi of device scores as numpy; the step metrics only for steps."""
+    keep = ("mse", "contact_losses", "failed") + (("transition_samples", "transition_mean", "steady_state_mse") if shape == "step" else ())
+    return {k: np.asarray(scores[k])[lo:hi] for k in keep}
+
+
+def _split(jobs):
+    """Row ranges (lo, hi) of each job in the concatenated case arrays."""
+    out, lo = [], 0
+    for job in jobs:
+        n = len(np.asarray(job[1]))
+        out.append((lo, lo + n))
+        lo += n
+    return out
 
 
 def _cost(scores):
@@ -271,8 +351,6 @@ def _load_ff(model_dir: Path):
 
 def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True, log=print) -> dict:
     """Run the study end to end into `out_dir`; returns the results dict (also `results.json`)."""
-    from tqdm import tqdm
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
@@ -331,49 +409,62 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     k_tune, k_eval = jax.random.split(key)
     tune_keys = jax.random.split(k_tune, cfg.tune_seeds)
 
-    # 3. tune the fixed-gain controllers
+    # 3. tune the fixed-gain controllers: every controller x shape search in one batched call
     if stage("tune"):
+        combos = [(n, sh) for n in ("P", "PI", "P+FF", "PI+FF") for sh in SHAPES]
+        cands = {c: gain_candidates(c[0], cfg.n_candidates) for c in combos}
+        jobs = [(n, cands[(n, sh)]["kp"], cands[(n, sh)]["ki"], _reference(sh, "old")) for n, sh in combos]
+        if progress:
+            log(f"[tune] {len(combos)} searches x {cfg.n_candidates} candidates x {cfg.tune_seeds} seeds in one call")
+        scores, _ = _fixed_cases_fn(tune_plant, False)(*_fixed_case_arrays(jobs), ff, tune_keys)
         best = {}
-        jobs = [(n, s) for n in ("P", "PI", "P+FF", "PI+FF") for s in SHAPES]
-        for name, shape in (tqdm(jobs, desc="tune", unit="search") if progress else jobs):
-            c = gain_candidates(name, cfg.n_candidates)
-            trace, status = run_fixed(tune_plant, name, c["kp"], c["ki"], ff, _reference(shape, "old"), tune_keys)
-            cost = _cost(_scores(trace, status, shape))
+        for (name, shape), (lo, hi) in zip(combos, _split(jobs)):
+            c = cands[(name, shape)]
+            cost = _cost(_host_scores(scores, shape, lo, hi))
             i = int(np.argmin(cost))
             best[f"{name}/{shape}"] = {"kp_mps_per_n": float(c["kp"][i]), "ki_mps_per_ns": float(c["ki"][i]),
                                        "cost": float(cost[i]), "candidates": int(len(cost))}
         finish("tune", best)
     gains = stages.load("tune")
 
-    # 4. tune the actor-critic
+    # 4. tune the actor-critic: both shapes in one batched call
     if stage("tune_ac"):
+        cands = {sh: ac_candidates(cfg.n_candidates, cfg.seed + (0 if sh == "sinusoid" else 1)) for sh in SHAPES}
+        c_all = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *[_ac_candidate_arrays(sh, cands[sh]) for sh in SHAPES])
+        refs = _stack_refs([_reference(sh, "old") for sh in SHAPES for _ in range(cfg.n_candidates)])
+        if progress:
+            log(f"[tune_ac] {len(SHAPES)} searches x {cfg.n_candidates} candidates x {cfg.tune_seeds} seeds in one call")
+        scores, _ = _ac_cases_fn(tune_plant, cfg.ac_train_trials, False)(c_all, refs, refs, tune_keys)
         best = {}
-        for shape in (tqdm(SHAPES, desc="tune AC", unit="search") if progress else SHAPES):
-            c = ac_candidates(cfg.n_candidates, cfg.seed + (0 if shape == "sinusoid" else 1))
-            ref = _reference(shape, "old")
-            trace, status = run_ac(tune_plant, shape, c, ref, ref, cfg.ac_train_trials, tune_keys)
-            cost = _cost(_scores(trace, status, shape))
+        for j, shape in enumerate(SHAPES):
+            lo, hi = j * cfg.n_candidates, (j + 1) * cfg.n_candidates
+            cost = _cost(_host_scores(scores, shape, lo, hi))
             i = int(np.argmin(cost))
-            best[shape] = {k: float(v[i]) for k, v in c.items()} | {"cost": float(cost[i]), "candidates": int(len(cost))}
+            best[shape] = {k: float(v[i]) for k, v in cands[shape].items()} | {"cost": float(cost[i]), "candidates": int(len(cost))}
         finish("tune_ac", best)
     ac_best = stages.load("tune_ac")
 
-    # 5. evaluate on held-out seeds
+    # 5. evaluate on held-out seeds: the fixed-gain cases in one call, the actor-critic cases in another
     eval_plant = _plant(cfg.eval_plant)
     eval_keys = jax.random.split(jax.random.fold_in(k_eval, 1), cfg.eval_seeds)
     traces_path = out / "stages" / "traces.npz"
     if stage("evaluate"):
         res, arrays = {}, {}
-        jobs = [(n, s, w) for n in CONTROLLERS for s in SHAPES for w in ("old", "new")]
-        for name, shape, which in (tqdm(jobs, desc="evaluate", unit="case") if progress else jobs):
-            ref = _reference(shape, which)
-            if name == "AC":
-                c = {k: np.asarray([v]) for k, v in ac_best[shape].items() if k in AC_RANGES}
-                trace, status = run_ac(eval_plant, shape, c, _reference(shape, "old"), ref, cfg.ac_train_trials, eval_keys)
-            else:
-                g = gains[f"{name}/{shape}"]
-                trace, status = run_fixed(eval_plant, name, [g["kp_mps_per_n"]], [g["ki_mps_per_ns"]], ff, ref, eval_keys)
-            sc = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], _scores(trace, status, shape))
+        fixed = [(n, sh, w) for n in CONTROLLERS if n != "AC" for sh in SHAPES for w in ("old", "new")]
+        ac = [("AC", sh, w) for sh in SHAPES for w in ("old", "new")]
+        jobs = [(n, [gains[f"{n}/{sh}"]["kp_mps_per_n"]], [gains[f"{n}/{sh}"]["ki_mps_per_ns"]], _reference(sh, w))
+                for n, sh, w in fixed]
+        if progress:
+            log(f"[evaluate] {len(fixed)} fixed-gain and {len(ac)} actor-critic cases x {cfg.eval_seeds} seeds on {cfg.eval_plant}")
+        f_scores, f_trace = _fixed_cases_fn(eval_plant, True)(*_fixed_case_arrays(jobs), ff, eval_keys)
+        c_ac = jax.tree_util.tree_map(
+            lambda *a: jnp.concatenate(a),
+            *[_ac_candidate_arrays(sh, {k: np.asarray([v]) for k, v in ac_best[sh].items() if k in AC_RANGES}) for _, sh, _ in ac])
+        a_scores, a_trace = _ac_cases_fn(eval_plant, cfg.ac_train_trials, True)(
+            c_ac, _stack_refs([_reference(sh, "old") for _, sh, _ in ac]), _stack_refs([_reference(sh, w) for _, sh, w in ac]), eval_keys)
+        cases = [(case, f_scores, f_trace, i) for i, case in enumerate(fixed)] + [(case, a_scores, a_trace, i) for i, case in enumerate(ac)]
+        for (name, shape, which), scores, trace, i in cases:
+            sc = {k: v[0] for k, v in _host_scores(scores, shape, i, i + 1).items()}
             entry = {"mse": float(sc["mse"].mean()), "mse_std": float(sc["mse"].std()),
                      "contact_losses": int(sc["contact_losses"].sum()), "failed_trials": int(sc["failed"].sum()),
                      "seeds": int(cfg.eval_seeds)}
@@ -387,9 +478,9 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
                           "steady_state_mse_std": float(np.nanstd(sc["steady_state_mse"]))}
             res.setdefault(shape, {}).setdefault(which, {})[name] = entry
             tag = f"{name}|{shape}|{which}"
-            arrays[f"{tag}|force"] = np.asarray(trace.force_n)[0, 0]
-            arrays[f"{tag}|ref"] = np.asarray(trace.force_ref_n)[0, 0]
-            arrays[f"{tag}|v"] = np.asarray(trace.v_cmd_mps)[0, 0]
+            arrays[f"{tag}|force"] = np.asarray(trace.force_n[i])
+            arrays[f"{tag}|ref"] = np.asarray(trace.force_ref_n[i])
+            arrays[f"{tag}|v"] = np.asarray(trace.v_cmd_mps[i])
         import io
 
         buf = io.BytesIO()
@@ -564,23 +655,31 @@ def _plots(out: Path, r, traces) -> None:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--out", required=True, help="output folder (a rerun into it resumes finished stages)")
+    """The ``softforce reproduce`` options; those that set a `ReproduceConfig` field have its name as dest."""
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder (results.json, tables.md, *.png, config.json); a rerun into it resumes finished stages")
     p.add_argument("--scale", choices=sorted(SCALES), default="cpu",
                    help="preset: tiny (seconds, for tests), cpu (about 10 min on 2 cores), paper (GPU: thousands of rollouts, MJX evaluation)")
-    p.add_argument("--seed", type=int, default=0, help="master seed")
-    p.add_argument("--eval-plant", choices=["axis", "mjx"], default=None, help="plant of the final evaluation (default: the preset's)")
-    p.add_argument("--candidates", type=int, default=None, help="tuning candidates per controller and shape")
-    p.add_argument("--eval-seeds", type=int, default=None, help="held-out evaluation seeds")
-    p.add_argument("--epochs", type=int, default=None, help="neural-model training epochs")
+    p.add_argument("--seed", type=int, default=None, help="master seed, in 0..2**32-2 (default: the preset's, 0)")
+    p.add_argument("--eval-plant", dest="eval_plant", choices=["axis", "mjx"], default=None,
+                   help="plant of the final evaluation (default: the preset's)")
+    p.add_argument("--candidates", dest="n_candidates", type=int, default=None, metavar="N",
+                   help="tuning candidates per controller and shape (default: the preset's)")
+    p.add_argument("--eval-seeds", dest="eval_seeds", type=int, default=None, metavar="N",
+                   help="held-out evaluation seeds (default: the preset's)")
+    p.add_argument("--epochs", type=int, default=None, metavar="N", help="neural-model training epochs (default: the preset's)")
+
+
+CONFIG_CLASS = ReproduceConfig
+
+
+def config_from_args(args) -> ReproduceConfig:
+    """The preset ``--scale`` with the fields set on the command line or in ``--config``."""
+    return from_args(ReproduceConfig, args, base=SCALES[args.scale])
 
 
 def main(args) -> int:
-    cfg = SCALES[args.scale]
-    over = {"seed": args.seed}
-    for arg, field in (("eval_plant", "eval_plant"), ("candidates", "n_candidates"), ("eval_seeds", "eval_seeds"), ("epochs", "epochs")):
-        if getattr(args, arg) is not None:
-            over[field] = getattr(args, arg)
-    cfg = dataclasses.replace(cfg, **over)
+    cfg = config_from_args(args)
     with OutputLock(args.out):
         reproduce(args.out, cfg)
     return 0
