@@ -154,6 +154,10 @@ class RTDERobot:
         estimates the TCP force from the joint currents and has no sensor to zero).
       pace: wait for the rest of the period in `command` (``waitPeriod``); False for tests
         and benchmarks.
+      watchdog_hz: if set, arm ur-rtde's watchdog at `zero` (``setWatchdog``) and kick it on
+        every `command` (``kickWatchdog``): the controller ends the control script, halting the
+        arm, when commands stop coming at this rate (Hz), e.g. a hung host. Off by default
+        because it stays armed after the trial: keep commanding, or `close` promptly.
 
     Attributes:
       stopped: a protective stop is active (the arm is halted until the next `zero`).
@@ -196,6 +200,7 @@ class RTDERobot:
         zero_samples: int = 25,
         zero_ft_sensor: bool = False,
         pace: bool = True,
+        watchdog_hz: float | None = None,
     ):
         if isinstance(axis, bool) or axis not in (0, 1, 2):
             raise UsageError(f"RTDERobot: axis must be 0 (x), 1 (y) or 2 (z) of the base frame (got {axis!r})")
@@ -209,6 +214,9 @@ class RTDERobot:
                             ("safety.max_force_n", safety.max_force_n)]:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise UsageError(f"RTDERobot: {name} must be a finite number > 0 (got {value!r})")
+        if watchdog_hz is not None and not (isinstance(watchdog_hz, (int, float)) and math.isfinite(watchdog_hz)
+                                            and 0 < watchdog_hz <= 1.0 / dt_s):
+            raise UsageError(f"RTDERobot: watchdog_hz must be None or in (0, {1.0 / dt_s:g}] Hz (got {watchdog_hz!r})")
         if isinstance(zero_samples, bool) or not isinstance(zero_samples, int) or zero_samples < 1:
             raise UsageError(f"RTDERobot: zero_samples must be an integer >= 1 (got {zero_samples!r})")
         if (control is None) != (receive is None):
@@ -222,6 +230,7 @@ class RTDERobot:
         self.acceleration_mps2, self.stop_deceleration_mps2 = float(acceleration_mps2), float(stop_deceleration_mps2)
         self.dt_s, self.safety = float(dt_s), safety
         self.zero_samples, self.zero_ft_sensor, self.pace = zero_samples, bool(zero_ft_sensor), bool(pace)
+        self.watchdog_hz = None if watchdog_hz is None else float(watchdog_hz)
         self.stopped, self.stop_reason = False, None
         self._offsets = None  # (force N, position m) along the axis at the last zero()
         self._t_cycle = None
@@ -249,6 +258,8 @@ class RTDERobot:
         self._offsets = (self.force_sign * float(np.mean(forces)), self.direction * float(np.mean(poses)))
         self.stopped, self.stop_reason = False, None
         self._t_cycle = self.control.initPeriod() if self.pace else None
+        if self.watchdog_hz is not None:
+            self.control.setWatchdog(self.watchdog_hz)
 
     # -- the Robot interface -----------------------------------------------------------------
     def read(self) -> tuple[float, float]:
@@ -288,6 +299,8 @@ class RTDERobot:
             xd = [0.0] * 6
             xd[self.axis] = self.direction * v
             self.control.speedL(xd, self.acceleration_mps2, self.dt_s)
+        if self.watchdog_hz is not None:
+            self.control.kickWatchdog()
         if self.pace:
             self.control.waitPeriod(self._t_cycle)
             self._t_cycle = self.control.initPeriod()

@@ -20,7 +20,8 @@ def constant(value_n, n):
 
 START_POSE = [0.4, -0.2, 0.3, 0.0, 3.14, 0.0]
 FORCE_BIAS = [1.0, -2.0, 5.0, 0.1, 0.2, 0.3]  # what the arm reads before zeroing (gravity, offsets)
-CONTROL_CALLS = ("speedL", "speedStop", "stopScript", "initPeriod", "waitPeriod", "zeroFtSensor", "disconnect")
+CONTROL_CALLS = ("speedL", "speedStop", "stopScript", "initPeriod", "waitPeriod", "zeroFtSensor", "disconnect",
+                 "setWatchdog", "kickWatchdog")
 
 
 class FakeArm:
@@ -89,6 +90,12 @@ class FakeArm:
     def disconnect(self):
         self.calls.append(("disconnect",))
 
+    def setWatchdog(self, min_frequency):
+        self.calls.append(("setWatchdog", min_frequency))
+
+    def kickWatchdog(self):
+        self.calls.append(("kickWatchdog",))
+
     def control_calls(self):
         return [c for c in self.calls if c[0] in CONTROL_CALLS]
 
@@ -99,7 +106,7 @@ def make(arm, **kw):
 
 def test_zero_command_read_and_shutdown_in_order():
     arm = FakeArm()
-    with make(arm, zero_samples=3, zero_ft_sensor=True) as robot:
+    with make(arm, zero_samples=3, zero_ft_sensor=True, watchdog_hz=20.0) as robot:
         assert robot.read() == (0.0, 0.0)  # zeroed at the start pose, bias removed
         robot.command(0.01)
         f, z = robot.read()
@@ -110,8 +117,9 @@ def test_zero_command_read_and_shutdown_in_order():
         ("zeroFtSensor",),
         ("initPeriod", 1), ("waitPeriod", 1), ("initPeriod", 2), ("waitPeriod", 2), ("initPeriod", 3),  # 3 zero samples
         ("initPeriod", 4),  # first control period starts
-        ("speedL", [0.0, 0.0, -0.01, 0.0, 0.0, 0.0], 1.0, 0.008), ("waitPeriod", 4), ("initPeriod", 5),
-        ("speedL", [0.0, 0.0, 0.002, 0.0, 0.0, 0.0], 1.0, 0.008), ("waitPeriod", 5), ("initPeriod", 6),
+        ("setWatchdog", 20.0),
+        ("speedL", [0.0, 0.0, -0.01, 0.0, 0.0, 0.0], 1.0, 0.008), ("kickWatchdog",), ("waitPeriod", 4), ("initPeriod", 5),
+        ("speedL", [0.0, 0.0, 0.002, 0.0, 0.0, 0.0], 1.0, 0.008), ("kickWatchdog",), ("waitPeriod", 5), ("initPeriod", 6),
         ("speedStop", 10.0), ("stopScript",), ("disconnect",), ("disconnect",),
     ]
 
@@ -245,7 +253,7 @@ def test_lazy_connection_and_missing_package(monkeypatch):
 @pytest.mark.parametrize("kw, match", [
     ({"axis": 3}, "axis must be 0"), ({"axis": True}, "axis"), ({"direction": 0}, "direction must be"),
     ({"force_sign": 2}, "force_sign"), ({"acceleration_mps2": 0.0}, "acceleration_mps2"),
-    ({"dt_s": math.nan}, "dt_s"), ({"zero_samples": 0}, "zero_samples"),
+    ({"dt_s": math.nan}, "dt_s"), ({"zero_samples": 0}, "zero_samples"), ({"watchdog_hz": 500.0}, "watchdog_hz"),
 ])
 def test_bad_rtde_arguments(kw, match):
     arm = FakeArm()
