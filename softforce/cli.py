@@ -1,15 +1,55 @@
 """The `softforce` command line: one command, a subcommand per job.
 
+Every subcommand but ``info`` takes ``--config FILE`` (``.toml``, ``.yaml``/``.yml`` or
+``.json``): its keys are the command's configuration fields (the names in its config
+dataclass and in the ``config.json`` it writes next to its outputs) and its other
+options by name (``out``, ``data``, ...; a dash may be written as ``_``). Flags given
+on the command line override the file. Unknown keys, wrong types and values out of
+range are refused naming what is allowed. ``--print-config`` prints the effective
+configuration as TOML (readable by ``--config``) and exits.
+
 Usage errors exit with code 2, failures with 1, each with one line on stderr;
 ``--debug`` shows the traceback instead.
+
+A subcommand is a module with ``add_arguments(parser)`` and ``main(args)``; with a
+configuration, also ``CONFIG_CLASS`` (a frozen dataclass) and ``config_from_args(args)``,
+and the options that set a field use the field's name as their ``dest``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
+from .config import did_you_mean, load_file, to_dict, to_toml
 from .errors import SoftforceError, UsageError
+
+__all__ = ["main", "build_parser", "COMMANDS"]
+
+COMMANDS = (
+    ("train", "train", "train the neural sponge model on logs"),
+    ("collect", "collect", "collect data with the compliance controller (simulated logs)"),
+    ("reproduce", "reproduce", "re-run the whole study in simulation"),
+    ("sweep", "sweep", "evaluate a grid of gains x references x sponges x seeds"),
+    ("tune", "tune", "gradient-based tuning of controller gains through the simulator"),
+    ("identify", "identify", "fit the contact model's physical parameters to a log"),
+    ("robustness", "robust", "evaluate controllers over a distribution of sponges, latencies and noise"),
+    ("render", "render", "render a rollout offscreen to MP4 or GIF with a force trace"),
+)
+"""(module of softforce, subcommand, one-line help) of every subcommand but ``info``."""
+
+_INTERNAL = frozenset({"help", "debug", "config", "print_config", "command"})
+
+
+@dataclasses.dataclass(frozen=True)
+class _Command:
+    name: str
+    help: str
+    add: object
+    main: object
+    config_class: type | None = None
+    config_from_args: object = None
 
 
 def _cmd_info(args) -> int:
@@ -28,69 +68,244 @@ def _cmd_info(args) -> int:
     return 0
 
 
-def _subcommands():
-    """(name, help, add_arguments, main) of every subcommand, imported lazily."""
-    cmds = [("info", "print versions, devices and the asset path", lambda p: None, _cmd_info)]
-    try:
-        from .train import add_train_arguments, train_main
+def _subcommands() -> list[_Command]:
+    """Every subcommand, its module imported now; a module not written yet is left out."""
+    import importlib
 
-        cmds.append(("train", "train the neural sponge model on logs", add_train_arguments, train_main))
-    except ImportError:
-        pass
-    for modname, cmd, help_ in [
-        ("collect", "collect", "collect data with the compliance controller (simulated logs)"),
-        ("reproduce", "reproduce", "re-run the whole study in simulation"),
-        ("sweep", "sweep", "evaluate a grid of gains x references x sponges x seeds"),
-        ("tune", "tune", "gradient-based tuning of controller gains through the simulator"),
-        ("identify", "identify", "fit the contact model's physical parameters to a log"),
-        ("robustness", "robust", "evaluate controllers over a distribution of sponges, latencies and noise"),
-        ("render", "render", "render a rollout offscreen to MP4 or GIF with a force trace"),
-    ]:
+    cmds = [_Command("info", "print versions, devices and the asset path", lambda p: None, _cmd_info)]
+    for modname, name, help_ in COMMANDS:
         try:
-            mod = __import__(f"softforce.{modname}", fromlist=["add_arguments", "main"])
-        except ImportError:
-            continue
+            mod = importlib.import_module(f"softforce.{modname}")
+        except ModuleNotFoundError as e:
+            if e.name == f"softforce.{modname}":
+                continue
+            raise
         if hasattr(mod, "add_arguments") and hasattr(mod, "main"):
-            cmds.append((cmd, help_, mod.add_arguments, mod.main))
+            cmds.append(_Command(name, help_, mod.add_arguments, mod.main,
+                                 getattr(mod, "CONFIG_CLASS", None), getattr(mod, "config_from_args", None)))
     return cmds
 
 
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults in the help, except where they say nothing: required options, flags, None."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if getattr(action, "softforce_required", False):
+            return text + " (required, here or in --config)"
+        if "%(default)" in text or action.default is argparse.SUPPRESS or not action.option_strings:
+            return text
+        if action.nargs == 0:
+            return text + " (default: off)"
+        if action.default is None:
+            return text  # its help says what happens without it
+        if isinstance(action.default, float):
+            return text + f" (default: {action.default:.6g})"
+        return super()._get_help_string(action)
+
+
+def _defer_required(p: argparse.ArgumentParser) -> None:
+    """Make required options optional to argparse (a --config file may set them); `_merge_config` checks them."""
+    usage = p.format_usage().removeprefix("usage: ").rstrip("\n")
+    for a in p._actions:
+        if a.required and a.option_strings:
+            a.required = False
+            a.softforce_required = True
+    p.usage = usage.replace("%", "%%")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    """The ``softforce`` parser with one subparser per subcommand."""
     parser = argparse.ArgumentParser(
         prog="softforce",
         description="Differentiable simulation and data-driven force control of a UR10 pressing a sponge.",
     )
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, help_, add, main in _subcommands():
-        p = sub.add_parser(name, help=help_, description=help_, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for cmd in _subcommands():
+        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help, formatter_class=_Formatter)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
-        add(p)
-        p.set_defaults(_main=main)
+        cmd.add(p)
+        if cmd.name != "info" and "--config" not in p._option_string_actions:
+            dests = {a.dest for a in p._actions}
+            only = [f.name for f in dataclasses.fields(cmd.config_class) if f.init and f.name not in dests] if cmd.config_class else []
+            g = p.add_argument_group("configuration file")
+            g.add_argument("--config", default=None, metavar="FILE",
+                           help="settings from a .toml, .yaml/.yml or .json file: keys are the "
+                                + (f"{cmd.config_class.__name__} fields (as in the config.json this command writes; "
+                                   + (f"these have no flag: {', '.join(only)}; " if only else "")
+                                   + "see its docstring for units) " if cmd.config_class else "")
+                                + "and the options above by name; flags given here override the file (default: none)")
+            g.add_argument("--print-config", action="store_true",
+                           help="print the effective configuration as TOML (readable by --config) and exit")
+        _defer_required(p)
+        p.set_defaults(_cmd=cmd, _parser=p)
     return parser
 
 
+# --------------------------------------------------------------------------- --config
+
+
+_UNSET = object()
+
+
+def _sub_argv(argv: list[str], command: str) -> list[str]:
+    """The arguments after the subcommand (the top level has only flags before it)."""
+    for i, tok in enumerate(argv):
+        if not tok.startswith("-"):
+            return argv[i + 1 :] if tok == command else []
+    return []
+
+
+def _given(p: argparse.ArgumentParser, sub_argv: list[str]) -> set[str]:
+    """The dests set on the command line (not by a default)."""
+    ns = argparse.Namespace(**{a.dest: _UNSET for a in p._actions if a.dest != argparse.SUPPRESS})
+    p.parse_known_args(sub_argv, namespace=ns)
+    return {k for k, v in vars(ns).items() if v is not _UNSET}
+
+
+def _option_value(a: argparse.Action, value, where: str):
+    """A file value for option `a`, checked as the flag would be."""
+    if a.nargs == 0:
+        if not isinstance(value, bool):
+            raise UsageError(f"{where} must be true or false (got {value!r})")
+        return value
+    many = a.nargs in ("+", "*") or isinstance(a.nargs, int)
+    if many:
+        values = list(value) if isinstance(value, (list, tuple)) else [value]
+        if a.nargs == "+" and not values:
+            raise UsageError(f"{where} needs at least one value")
+        return [_scalar(a, v, where) for v in values]
+    return _scalar(a, value, where)
+
+
+def _scalar(a: argparse.Action, v, where: str):
+    if a.type is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise UsageError(f"{where} must be an integer (got {v!r})")
+    elif a.type is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise UsageError(f"{where} must be a number (got {v!r})")
+        v = float(v)
+    elif a.type is None:
+        if not isinstance(v, str):
+            raise UsageError(f"{where} must be a string (got {v!r})")
+    elif isinstance(v, str):
+        try:
+            v = a.type(v)
+        except (argparse.ArgumentTypeError, TypeError, ValueError) as e:
+            raise UsageError(f"{where}: {e}") from None
+    if a.choices is not None and v not in a.choices:
+        raise UsageError(f"{where} must be one of {', '.join(map(str, a.choices))} (got {v!r})")
+    return v
+
+
+def _merge_config(args, cmd: _Command, p: argparse.ArgumentParser, sub_argv: list[str]) -> None:
+    """Fill `args` from the --config file where no flag was given; record ``args._explicit``."""
+    actions = {a.dest: a for a in p._actions if a.dest not in _INTERNAL and a.dest != argparse.SUPPRESS}
+    given = _given(p, sub_argv) - _INTERNAL
+    explicit = set(given)
+    path = getattr(args, "config", None)
+    if path:
+        data = load_file(path)
+        fields = [f.name for f in dataclasses.fields(cmd.config_class) if f.init] if cmd.config_class else []
+        names = {d: d for d in [*fields, *actions]}
+        for d, a in actions.items():  # the long option's name too (--trials for n_trials)
+            for s in a.option_strings:
+                if s.startswith("--") and a.nargs != 0:
+                    names.setdefault(s[2:].replace("-", "_"), d)
+        allowed = list(dict.fromkeys([*fields, *actions]))
+        source = {}
+        for key, value in data.items():
+            dest = names.get(str(key).replace("-", "_"))
+            if dest is None:
+                raise UsageError(f"unknown key {key!r} in {path}{did_you_mean(key, names) or ';'} allowed keys: {', '.join(allowed)}")
+            if dest in source:
+                raise UsageError(f"{path} sets {dest} twice (as {source[dest]!r} and {key!r})")
+            source[dest] = key
+            if dest in given:
+                continue  # the command line wins
+            a = actions.get(dest)
+            where = f"{path}: {key}"
+            if dest in fields:  # type and range are checked with the whole configuration
+                if a is not None and a.choices is not None and isinstance(value, str) and value not in a.choices:
+                    raise UsageError(f"{where} must be one of {', '.join(map(str, a.choices))} (got {value!r})")
+            else:
+                value = _option_value(a, value, where)
+            setattr(args, dest, value)
+            explicit.add(dest)
+    args._explicit = frozenset(explicit)
+    if not getattr(args, "print_config", False):
+        missing = [a for a in actions.values() if getattr(a, "softforce_required", False) and getattr(args, a.dest, None) is None]
+        if missing:
+            p.error("the following arguments are required (here or in --config): "
+                    + ", ".join("/".join(a.option_strings) for a in missing))
+
+
+def effective_config(args) -> dict:
+    """The command's effective configuration and options, as `--print-config` shows them."""
+    cmd, p = args._cmd, args._parser
+    out = to_dict(cmd.config_from_args(args)) if cmd.config_from_args else {}
+    for a in p._actions:
+        if a.dest not in _INTERNAL and a.dest != argparse.SUPPRESS and a.dest not in out and hasattr(args, a.dest):
+            out[a.dest] = getattr(args, a.dest)
+    return out
+
+
+# --------------------------------------------------------------------------- main
+
+
 def main(argv=None) -> int:
+    """Run ``softforce ARGS``; returns the exit code (argparse's own errors exit with 2)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
         return 2
+    name = args.command
+    from ._io import set_command_line
+
+    set_command_line(["softforce", *argv])  # what the manifests record; cleared in `finally`
     try:
-        return int(args._main(args) or 0)
+        if name != "info":
+            _merge_config(args, args._cmd, args._parser, _sub_argv(argv, name))
+            if getattr(args, "print_config", False):
+                cls = args._cmd.config_class
+                head = f"# softforce {name}: effective configuration" + (f" ({cls.__name__} fields, then options)" if cls else "")
+                print(head + "\n" + to_toml(effective_config(args)), end="")
+                return 0
+        return int(args._cmd.main(args) or 0)
     except UsageError as e:
         if args.debug:
             raise
-        print(f"softforce {args.command}: error: {e}", file=sys.stderr)
+        print(f"softforce {name}: error: {_line(e)}", file=sys.stderr)
         return 2
     except SoftforceError as e:
         if args.debug:
             raise
-        print(f"softforce {args.command}: failed: {e}", file=sys.stderr)
+        print(f"softforce {name}: failed: {_line(e)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"softforce {args.command}: interrupted; run it again with the same arguments to resume", file=sys.stderr)
+        print(f"softforce {name}: interrupted; run it again with the same arguments to resume", file=sys.stderr)
         return 130
+    except OSError as e:
+        if args.debug:
+            raise
+        print(f"softforce {name}: failed: {_line(e)}", file=sys.stderr)
+        return 1
+    except Exception as e:  # noqa: BLE001 - a bug: say so in one line, the traceback with --debug
+        if args.debug:
+            raise
+        print(f"softforce {name}: internal error ({type(e).__name__}: {_line(e)}); "
+              f"please report it with the output of --debug", file=sys.stderr)
+        return 1
+    finally:
+        set_command_line(None)
+
+
+def _line(e: BaseException) -> str:
+    return " ".join(str(e).splitlines()) or type(e).__name__
 
 
 if __name__ == "__main__":

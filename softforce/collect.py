@@ -25,14 +25,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import trajectories as tr
-from ._io import OutputLock, write_manifest
-from .config import to_dict
+from ._io import OutputLock, atomic_write_json, write_manifest
+from .config import check_fields, from_args, to_dict
 from .control import ComplianceController, ComplianceParams
 from .errors import UsageError, check_range
 from .plants import make_plant
 from .rollout import rollout
 
-__all__ = ["CollectConfig", "collect", "write_collected", "add_arguments", "main"]
+__all__ = ["CollectConfig", "collect", "write_collected", "add_arguments", "config_from_args", "main"]
 
 FAMILIES = ("study_sinusoid", "study_step", "sinusoid", "multisine", "steps")
 
@@ -66,12 +66,22 @@ class CollectConfig:
     chunk_trials: int = 32
 
     def __post_init__(self):
+        check_fields(self)
         check_range("CollectConfig.n_trials", self.n_trials, 1, 100000)
         check_range("CollectConfig.n_samples", self.n_samples, 100, 10**6)
         check_range("CollectConfig.a_mps_per_n", self.a_mps_per_n, 0.0, 1.0)
         check_range("CollectConfig.kp_per_s", self.kp_per_s, 0.0, 1000.0)
         check_range("CollectConfig.stiffness_spread", self.stiffness_spread, 0.0, 0.9)
         check_range("CollectConfig.chunk_trials", self.chunk_trials, 1, 1 << 20)
+        check_range("CollectConfig.seed", self.seed, 0, 2**32 - 1)
+        nyquist_hz = 0.5 / tr.DT_S
+        check_range("CollectConfig.amplitude_range_m", self.amplitude_range_m, 0.0, 0.05, low_inclusive=False)
+        check_range("CollectConfig.frequency_range_hz", self.frequency_range_hz, 0.0, nyquist_hz,
+                    low_inclusive=False, high_inclusive=False)
+        for name in ("amplitude_range_m", "frequency_range_hz"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise UsageError(f"CollectConfig.{name} must be (low, high) with low <= high (got {getattr(self, name)!r})")
         if self.plant not in ("axis", "mjx"):
             raise UsageError(f"CollectConfig.plant must be 'axis' or 'mjx' (got {self.plant!r})")
 
@@ -191,24 +201,35 @@ def to_dict_params(tree) -> dict:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--trials", type=int, default=CollectConfig.n_trials, help="number of trials")
-    p.add_argument("--samples", type=int, default=CollectConfig.n_samples, help="samples per trial (125 Hz)")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed")
-    p.add_argument("--plant", choices=["axis", "mjx"], default="axis", help="plant")
-    p.add_argument("--stiffness-spread", type=float, default=0.0, help="relative per-trial sponge stiffness variation")
+    """The ``softforce collect`` options; those that set a `CollectConfig` field have its name as dest."""
+    d = CollectConfig()
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (logs.csv and its sidecar, config.json, manifest.json)")
+    p.add_argument("--trials", dest="n_trials", type=int, default=d.n_trials, metavar="N", help="number of trials (rollouts), 1..100000")
+    p.add_argument("--samples", dest="n_samples", type=int, default=d.n_samples, metavar="N",
+                   help="samples per trial at 125 Hz (3300 = 26.4 s), 100..10**6")
+    p.add_argument("--seed", type=int, default=d.seed, help="PRNG seed of references, sponges and noise, in 0..2**32-1")
+    p.add_argument("--plant", choices=["axis", "mjx"], default=d.plant, help="plant: the 1-D axis model or the MJX UR10")
+    p.add_argument("--stiffness-spread", dest="stiffness_spread", type=float, default=d.stiffness_spread, metavar="S",
+                   help="per-trial sponge stiffness variation, relative (dimensionless, 0..0.9): scales drawn in [1 - S, 1 + S]")
+
+
+def config_from_args(args) -> CollectConfig:
+    """The `CollectConfig` of parsed arguments (`softforce.config.from_args`)."""
+    return from_args(CollectConfig, args)
+
+
+CONFIG_CLASS = CollectConfig
 
 
 def main(args) -> int:
-    cfg = CollectConfig(
-        n_trials=args.trials, n_samples=args.samples, seed=args.seed, plant=args.plant,
-        stiffness_spread=args.stiffness_spread,
-    )
+    cfg = config_from_args(args)
     out = Path(args.out)
     with OutputLock(out):
         logs = collect(cfg, progress=True)
         path = write_collected(out, logs, cfg)
         write_manifest(out, to_dict(cfg), seed=cfg.seed)
+        atomic_write_json(out / "config.json", to_dict(cfg))
     lost = logs["contact_lost"].mean()
     print(f"wrote {path} ({logs['z'].size} samples, {cfg.n_trials} trials, contact lost in {lost:.1%} of samples)")
+    print(f"outputs in {out}/ (logs.csv, logs.csv.json, config.json, manifest.json)")
     return 0

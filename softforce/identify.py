@@ -57,7 +57,7 @@ import numpy as np
 
 from . import contact
 from ._io import OutputLock, atomic_savefig, atomic_write_json, write_manifest
-from .config import to_dict
+from .config import check_fields, from_args, to_dict
 from .errors import SoftforceError, UsageError, check_range
 
 __all__ = [
@@ -71,6 +71,7 @@ __all__ = [
     "identify",
     "simulated_log",
     "add_arguments",
+    "config_from_args",
     "main",
 ]
 
@@ -118,14 +119,17 @@ class IdentifyConfig:
     z_filter_hz: float | None = 5.0
 
     def __post_init__(self):
+        check_fields(self)
+        if self.z_filter_hz == 0.0:
+            object.__setattr__(self, "z_filter_hz", None)  # 0 is "no filter" (TOML has no null)
         if self.law not in LAWS:
             raise UsageError(f"law must be one of {', '.join(LAWS)} (got {self.law!r})")
         if self.preload not in PRELOAD_MODES:
             raise UsageError(f"preload must be one of {', '.join(PRELOAD_MODES)} (got {self.preload!r})")
-        for name, low in (("n_branches", 1), ("adam_steps", 0), ("lbfgs_steps", 0)):
+        for name, low, high in (("n_branches", 1, 16), ("adam_steps", 0, 10**6), ("lbfgs_steps", 0, 10**6)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
-                raise UsageError(f"IdentifyConfig.{name} must be an integer >= {low} (got {v!r})")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not low <= v <= high:
+                raise UsageError(f"IdentifyConfig.{name} must be an integer >= {low} and <= {high} (got {v!r})")
         if self.adam_steps + self.lbfgs_steps < 1:
             raise UsageError("IdentifyConfig needs adam_steps + lbfgs_steps >= 1")
         if self.preload_depth_m is not None:
@@ -632,33 +636,51 @@ def _plot(path: Path, log, cfg: IdentifyConfig, res: IdentifyResult) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``softforce identify`` options; those that set an `IdentifyConfig` field have its name as dest."""
     d = IdentifyConfig()
-    p.add_argument("--data", required=True, help="log CSV (t, z, fz, vz_cmd[, trial]); a sidecar LOG.csv.json is read")
-    p.add_argument("--out", required=True, help="output folder (params.json, report.json, fit.png, manifest.json)")
+    p.add_argument("--data", required=True, metavar="CSV",
+                   help="log CSV, columns t (s), z (m), fz (N), vz_cmd (m/s)[, trial]; a sidecar LOG.csv.json is read")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder (params.json, report.json, fit.png, config.json, manifest.json)")
     p.add_argument("--law", choices=LAWS, default=d.law, help="contact law to fit")
-    p.add_argument("--branches", type=int, default=d.n_branches, help="Maxwell branches of the hysteretic sponge")
+    p.add_argument("--branches", dest="n_branches", type=int, default=d.n_branches, metavar="N",
+                   help="Maxwell branches of the hysteretic sponge, 1..16")
     p.add_argument("--preload", choices=PRELOAD_MODES, default=d.preload,
                    help="preload depth: fit it, take the sidecar's preload_depth_m, or auto (sidecar if declared)")
-    p.add_argument("--preload-depth", type=float, default=None, help="known preload depth (m); overrides --preload")
-    p.add_argument("--holdout", type=float, default=d.holdout_fraction, help="fraction of each trial held out at its end")
-    p.add_argument("--adam-steps", type=int, default=d.adam_steps, help="Adam steps before L-BFGS")
-    p.add_argument("--lbfgs-steps", type=int, default=d.lbfgs_steps, help="L-BFGS iterations")
-    p.add_argument("--sample-rate", type=float, default=None, help="sample rate (Hz) when the sidecar declares none")
-    p.add_argument("--no-despike", action="store_true", help="keep isolated position spikes (no median of 3)")
-    p.add_argument("--z-filter", type=float, default=d.z_filter_hz,
-                   help="zero-phase low-pass cutoff (Hz) of the position; 0 for none")
+    p.add_argument("--preload-depth", dest="preload_depth_m", type=float, default=None, metavar="M",
+                   help="known preload depth (m), in (0, 0.05]; overrides --preload (default: none, see --preload)")
+    p.add_argument("--holdout", dest="holdout_fraction", type=float, default=d.holdout_fraction, metavar="F",
+                   help="fraction of each trial held out at its end (dimensionless), in [0, 0.9]")
+    p.add_argument("--adam-steps", dest="adam_steps", type=int, default=d.adam_steps, metavar="N", help="Adam steps before L-BFGS")
+    p.add_argument("--lbfgs-steps", dest="lbfgs_steps", type=int, default=d.lbfgs_steps, metavar="N", help="L-BFGS iterations")
+    p.add_argument("--sample-rate", dest="sample_rate", type=float, default=None, metavar="HZ",
+                   help="sample rate (Hz) when the sidecar declares none (default: 125 Hz)")
+    p.add_argument("--no-despike", dest="despike", action="store_false",
+                   help="keep isolated position spikes (no median of 3)")
+    p.add_argument("--z-filter", dest="z_filter_hz", type=float, default=d.z_filter_hz, metavar="HZ",
+                   help="zero-phase low-pass cutoff (Hz) of the position, below the Nyquist frequency (62.5 Hz at 125 Hz); 0 for none")
+
+
+CONFIG_CLASS = IdentifyConfig
+
+
+def config_from_args(args) -> IdentifyConfig:
+    """The `IdentifyConfig` of parsed arguments (`softforce.config.from_args`)."""
+    return from_args(IdentifyConfig, args)
 
 
 def main(args) -> int:
     from .data import read_log
 
-    cfg = IdentifyConfig(law=args.law, n_branches=args.branches, preload=args.preload, preload_depth_m=args.preload_depth,
-                         holdout_fraction=args.holdout, adam_steps=args.adam_steps, lbfgs_steps=args.lbfgs_steps,
-                         despike=not args.no_despike, z_filter_hz=args.z_filter or None)
+    cfg = config_from_args(args)
     log = read_log(args.data, args.sample_rate)
+    if cfg.z_filter_hz is not None and not cfg.z_filter_hz < 0.5 * log.sample_rate_hz:
+        raise UsageError(f"--z-filter must be below the Nyquist frequency {0.5 * log.sample_rate_hz:g} Hz of the "
+                         f"{log.sample_rate_hz:g} Hz log, or 0 for none (got {cfg.z_filter_hz:g})")
     out = Path(args.out)
     with OutputLock(out):
         write_manifest(out, to_dict(cfg) | {"data": str(args.data)})
+        atomic_write_json(out / "config.json", to_dict(cfg))
         res = identify(log, cfg, progress=True)
         atomic_write_json(out / "params.json", {"law": cfg.law, "params": res.params, "preload_source": res.preload_source})
         report = {
@@ -673,6 +695,7 @@ def main(args) -> int:
     print(f"identify {cfg.law}: " + ", ".join(f"{k}={_fmt(v)}" for k, v in res.params.items())
           + f" (preload: {res.preload_source}); force RMSE {res.rmse_fit_n:.4g} N fitted, {res.rmse_holdout_n:.4g} N held out "
           f"(start: {res.initial_rmse_holdout_n:.4g} N); {res.wall_s:.1f} s")
+    print(f"outputs in {out}/ (params.json, report.json, fit.png, config.json, manifest.json)")
     return 0
 
 

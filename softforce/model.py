@@ -56,6 +56,7 @@ import optax
 from flax import nnx, struct
 
 from . import _io
+from .config import check_fields
 from .data import FEATURE_NAMES, Scaler
 from .errors import SoftforceError, UsageError
 
@@ -258,7 +259,8 @@ class TrainConfig:
     chunk_epochs: int = 10
 
     def __post_init__(self):
-        object.__setattr__(self, "hidden", tuple(self.hidden))
+        check_fields(self)
+        self.check()
 
     def check(self) -> "TrainConfig":
         """Raise `UsageError` naming the first field out of its range; returns self."""
@@ -277,10 +279,10 @@ class TrainConfig:
                 rb = "]" if hi_incl else ")"
                 raise UsageError(f"TrainConfig.{name} must be a number in {lb}{lo}, {'inf' if hi is None else hi}{rb} (got {v!r})")
 
-        integer("epochs", 1)
-        integer("batch_size", 1)
+        integer("epochs", 1, 10**6)
+        integer("batch_size", 1, 2**24 - 1)
         integer("seed", 0, 2**32 - 1)
-        integer("chunk_epochs", 1)
+        integer("chunk_epochs", 1, 10**6)
         integer("filter_order", 1, 8)
         number("learning_rate", 0.0, None)
         number("lr_decay", 0.0, None, lo_incl=True)
@@ -289,8 +291,9 @@ class TrainConfig:
         number("val_fraction", 0.0, 1.0)
         number("test_fraction", 0.0, 1.0)
         number("cutoff_hz", 0.0, None)
-        if not self.hidden or any(isinstance(h, bool) or not isinstance(h, (int, np.integer)) or h < 1 for h in self.hidden):
-            raise UsageError(f"TrainConfig.hidden must be a non-empty tuple of positive integers (got {self.hidden!r})")
+        if (not isinstance(self.hidden, tuple) or not self.hidden or len(self.hidden) > 16
+                or any(isinstance(h, bool) or not isinstance(h, (int, np.integer)) or not 1 <= h <= 4096 for h in self.hidden)):
+            raise UsageError(f"TrainConfig.hidden must be 1 to 16 layer widths, integers in 1..4096 (got {self.hidden!r})")
         for name in ("scale_target", "drop_contact_lost"):
             if not isinstance(getattr(self, name), bool):
                 raise UsageError(f"TrainConfig.{name} must be true or false (got {getattr(self, name)!r})")

@@ -56,7 +56,7 @@ import numpy as np
 from . import metrics as metrics_lib
 from . import trajectories as tr
 from ._io import OutputLock, atomic_savefig, atomic_write_bytes, atomic_write_json, atomic_write_text, write_manifest
-from .config import to_dict
+from .config import check_fields, from_args, to_dict
 from .contact import scaled_sponge as _scaled_sponge  # the sponge scales (moved to contact; the old name stays for importers)
 from .control import PController, PIController, PIParams, PParams
 from .errors import UsageError, check_range
@@ -76,6 +76,7 @@ __all__ = [
     "read_results",
     "init_distributed",
     "add_arguments",
+    "config_from_args",
     "main",
 ]
 
@@ -135,8 +136,9 @@ class SweepConfig:
     seed: int = 0
 
     def __post_init__(self):
+        check_fields(self)
         if self.controller not in CONTROLLERS:
-            raise UsageError(f"controller must be one of {', '.join(CONTROLLERS)} (got {self.controller!r})")
+            raise UsageError(f"SweepConfig.controller must be one of {', '.join(CONTROLLERS)} (got {self.controller!r})")
         for name in ("kp", "ki", "references", "stiffness_scales", "recovery_scales"):
             if len(getattr(self, name)) == 0:
                 raise UsageError(f"SweepConfig.{name} needs at least one value")
@@ -148,10 +150,11 @@ class SweepConfig:
             parse_reference(ref)
         if len(set(self.references)) != len(self.references):
             raise UsageError(f"SweepConfig.references has duplicates (got {', '.join(self.references)})")
-        for name, low in (("n_seeds", 1), ("n_random", 0), ("n_steps", 2), ("chunk_size", 1), ("seed", 0)):
+        for name, low, high in (("n_seeds", 1, 10**6), ("n_random", 0, 10**8), ("n_steps", 2, 10**6),
+                                ("chunk_size", 1, 2**24), ("seed", 0, 2**32 - 1)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
-                raise UsageError(f"SweepConfig.{name} must be an integer >= {low} (got {v!r})")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not low <= v <= high:
+                raise UsageError(f"SweepConfig.{name} must be an integer >= {low} and <= {high} (got {v!r})")
 
     @property
     def n_gains(self) -> int:
@@ -618,45 +621,54 @@ def _values(text: str, name: str, *, integer=False) -> tuple:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``softforce sweep`` options; those that set a `SweepConfig` field have its name as dest."""
     d = SweepConfig()
-    p.add_argument("--out", required=True, help="output folder (a rerun with the same options resumes)")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="output folder (results.csv, summary.json, heatmaps, config.json); a rerun with the same options resumes")
     p.add_argument("--controller", choices=CONTROLLERS, default=d.controller, help="controller whose gains are swept")
-    p.add_argument("--kp", default="1e-5:1e-2:8", help="kp values (m/s per N): a,b,c or lo:hi:n (log-spaced)")
-    p.add_argument("--ki", default="1e-4:1e-1:8", help="ki values (m/s per N s), PI only: a,b,c or lo:hi:n")
-    p.add_argument("--random", type=int, default=0, metavar="N",
-                   help="draw N gain pairs log-uniformly in the kp and ki ranges instead of the grid")
-    p.add_argument("--references", default=",".join(REFERENCES), help=f"comma-separated, from {', '.join(REFERENCES)}")
-    p.add_argument("--stiffness", default="1", help="sponge stiffness scales: a,b,c or lo:hi:n")
-    p.add_argument("--recovery", default="1", help="sponge recovery-time scales: a,b,c or lo:hi:n")
-    p.add_argument("--seeds", type=int, default=d.n_seeds, help="sensor-noise seeds per combination")
-    p.add_argument("--steps", type=int, default=d.n_steps, help="samples per rollout (3300 = one 26.4 s trial)")
-    p.add_argument("--chunk-size", type=int, default=d.chunk_size, help="rollouts per jitted call")
-    p.add_argument("--seed", type=int, default=d.seed, help="master seed")
+    p.add_argument("--kp", default="1e-5:1e-2:8", metavar="LIST",
+                   help="kp values (m/s per N), each in (0, 1]: a,b,c or lo:hi:n (n log-spaced values)")
+    p.add_argument("--ki", default="1e-4:1e-1:8", metavar="LIST",
+                   help="ki values (m/s per N s), each in [0, 10], PI only: a,b,c or lo:hi:n")
+    p.add_argument("--random", dest="n_random", type=int, default=d.n_random, metavar="N",
+                   help="draw N gain pairs log-uniformly in the kp and ki ranges instead of the grid (0: the grid)")
+    p.add_argument("--references", default=",".join(REFERENCES), metavar="LIST", help=f"comma-separated, from {', '.join(REFERENCES)}")
+    p.add_argument("--stiffness", dest="stiffness_scales", default="1", metavar="LIST",
+                   help="sponge stiffness scales (dimensionless multipliers of k_eq and the branches, > 0): a,b,c or lo:hi:n")
+    p.add_argument("--recovery", dest="recovery_scales", default="1", metavar="LIST",
+                   help="sponge recovery-time scales (dimensionless multipliers of the branch time constants, > 0): a,b,c or lo:hi:n")
+    p.add_argument("--seeds", dest="n_seeds", type=int, default=d.n_seeds, metavar="N", help="sensor-noise seeds per combination")
+    p.add_argument("--steps", dest="n_steps", type=int, default=d.n_steps, metavar="N",
+                   help="samples per rollout at 125 Hz (3300 = one 26.4 s trial)")
+    p.add_argument("--chunk-size", dest="chunk_size", type=int, default=d.chunk_size, metavar="N", help="rollouts per jitted call")
+    p.add_argument("--seed", type=int, default=d.seed, help="master seed (sensor noise, random gains), in 0..2**32-1")
     p.add_argument("--no-plots", action="store_true", help="skip the heatmap PNGs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = p.add_argument_group("several hosts (jax.distributed; see docs/beyond.md)")
     g.add_argument("--distributed", action="store_true",
                    help="call jax.distributed.initialize() first (cluster settings auto-detected, e.g. Slurm)")
-    g.add_argument("--coordinator", default=None, metavar="HOST:PORT", help="coordinator address (process 0's host)")
-    g.add_argument("--num-processes", type=int, default=None, help="number of processes (hosts)")
-    g.add_argument("--process-id", type=int, default=None, help="this process's index, 0 .. num-processes - 1")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="coordinator address (process 0's host) (default: auto-detected with --distributed)")
+    g.add_argument("--num-processes", type=int, default=None, metavar="N",
+                   help="number of processes (hosts) (default: auto-detected with --distributed)")
+    g.add_argument("--process-id", type=int, default=None, metavar="I",
+                   help="this process's index, 0 .. num-processes - 1 (default: auto-detected with --distributed)")
+
+
+def _references(text: str) -> tuple[str, ...]:
+    return tuple(r.strip() for r in text.split(",") if r.strip())
+
+
+CONFIG_CLASS = SweepConfig
 
 
 def config_from_args(args) -> SweepConfig:
-    refs = tuple(r.strip() for r in args.references.split(",") if r.strip())
-    return SweepConfig(
-        controller=args.controller,
-        kp=_values(args.kp, "kp"),
-        ki=_values(args.ki, "ki") if args.controller == "PI" else (0.0,),
-        references=refs,
-        stiffness_scales=_values(args.stiffness, "stiffness"),
-        recovery_scales=_values(args.recovery, "recovery"),
-        n_seeds=args.seeds,
-        n_random=args.random,
-        n_steps=args.steps,
-        chunk_size=args.chunk_size,
-        seed=args.seed,
-    )
+    """The `SweepConfig` of parsed arguments; list flags (``a,b,c``, ``lo:hi:n``) are parsed here."""
+    cfg = from_args(SweepConfig, args, convert={
+        "kp": lambda t: _values(t, "kp"), "ki": lambda t: _values(t, "ki"), "references": _references,
+        "stiffness_scales": lambda t: _values(t, "stiffness"), "recovery_scales": lambda t: _values(t, "recovery"),
+    })
+    return cfg if cfg.controller == "PI" else dataclasses.replace(cfg, ki=(0.0,))
 
 
 def init_distributed(coordinator=None, num_processes=None, process_id=None) -> None:
@@ -683,6 +695,8 @@ def main(args) -> int:
     if jax.process_index() == 0:
         with OutputLock(args.out):
             run_sweep(args.out, cfg, progress=not args.no_progress, plots=not args.no_plots)
+        print(f"outputs in {args.out}/ (results.csv, summary.json, {'' if args.no_plots else 'heatmap_*.png, '}"
+              "config.json, manifest.json)")
     else:
         run_sweep(args.out, cfg, progress=False, plots=False)
     return 0

@@ -12,6 +12,7 @@ and ends bitwise-identical to an uninterrupted one), then writes into ``out_dir`
 * ``history.csv`` -- epoch, train_loss, val_loss, train_mae_mps, val_mae_mps;
 * ``metrics.json`` -- test MAE and max abs error (m/s), per-split metrics, sample counts;
 * ``inputs_filtered.png``, ``features_scaled.png``, ``loss.png``, ``predictions.png``;
+* ``config.json`` -- the `TrainConfig` (``softforce train --config`` reads it back);
 * ``manifest.json`` -- configuration, seed, versions, command line;
 * ``train_state.npz`` -- the resumable training state.
 
@@ -21,7 +22,7 @@ The same data, configuration and seed give bitwise-identical results on a CPU.
 Command line (mounted by `softforce.cli` as ``softforce train``)::
 
     softforce train --data run1.csv run2.csv --out runs/sponge [--epochs 300] [--batch-size 128]
-                    [--seed 0] [--sample-rate 125] [--config train.json] [--fresh] [--no-progress] [--no-plots]
+                    [--seed 0] [--sample-rate 125] [--config train.toml] [--fresh] [--no-progress] [--no-plots]
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import json
 import os
 import sys
 import time
+import zipfile
 from pathlib import Path
 from typing import Sequence
 
@@ -43,12 +45,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _io
-from .config import load_config, to_dict
+from .config import from_args, to_dict
 from .data import Dataset, Scaler, make_dataset, read_log
 from .errors import SoftforceError, UsageError
 from .model import HISTORY_KEYS, SpongeModel, TrainConfig, check_history, make_trainer, predict, save_model
 
-__all__ = ["run_train", "add_train_arguments", "train_main", "TARGET_MAE_MPS"]
+__all__ = ["run_train", "add_arguments", "add_train_arguments", "config_from_args", "main", "train_main", "TARGET_MAE_MPS"]
 
 TARGET_MAE_MPS = 1.0e-4
 """The accuracy the study reported (1.04e-4 m/s), the bar for held-out test MAE."""
@@ -112,8 +114,8 @@ def _load_state(path: Path, template, fingerprint: str):
                         return None
                     new.append(jnp.asarray(a))
             history = {k: list(z[f"history_{k}"]) for k in HISTORY_KEYS}
-    except (OSError, ValueError, KeyError, EOFError):
-        return None
+    except (OSError, ValueError, KeyError, EOFError, TypeError, AttributeError, zipfile.BadZipFile):
+        return None  # truncated, not an .npz, or not a state this version wrote: start afresh
     state = jax.tree.unflatten(treedef, new)
     if any(len(v) != int(state.epoch) for v in history.values()):
         return None
@@ -254,6 +256,7 @@ def run_train(
              "resumed_from_epoch": resumed_from},
             seed=config.seed,
         )
+        _io.atomic_write_json(out_dir / "config.json", to_dict(config))
     return {
         "out_dir": str(out_dir),
         "model_dir": str(model_dir),
@@ -388,20 +391,31 @@ def _plots(out_dir: Path, model, ds: Dataset, history: dict) -> None:
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``softforce train`` options to `parser` (a subcommand's parser)."""
+    """Add the ``softforce train`` options to `parser` (a subcommand's parser).
+
+    The options that set a `TrainConfig` field have the field's name as their dest; the
+    other fields (learning_rate, hidden, cutoff_hz, ...) are set in a ``--config`` file.
+    """
     d = TrainConfig()
-    parser.add_argument("--data", nargs="+", required=True, metavar="CSV", help="log CSV file(s) (schema: softforce.data)")
-    parser.add_argument("--out", required=True, metavar="DIR", help="output folder (checkpoint, history, metrics, plots)")
-    parser.add_argument("--epochs", type=int, default=None, metavar="N", help=f"epochs (default {d.epochs})")
-    parser.add_argument("--batch-size", type=int, default=None, metavar="B", help=f"minibatch size (default {d.batch_size})")
-    parser.add_argument("--seed", type=int, default=None, metavar="S", help=f"seed of weights, shuffling and split (default {d.seed})")
-    parser.add_argument("--sample-rate", type=float, default=None, metavar="HZ",
-                        help="sample rate of logs without a sidecar sample_rate_hz (default 125)")
-    parser.add_argument("--config", default=None, metavar="FILE", help="TrainConfig as JSON or TOML; flags override it")
+    parser.add_argument("--data", nargs="+", metavar="CSV", required=True,
+                        help="log CSV file(s), columns t (s), z (m), fz (N), vz_cmd (m/s)[, trial, contact_lost] "
+                             "(schema: softforce.data)")
+    parser.add_argument("--out", metavar="DIR", required=True,
+                        help="output folder (model/, history.csv, metrics.json, plots, config.json, manifest.json)")
+    parser.add_argument("--epochs", type=int, default=d.epochs, metavar="N", help="training epochs (passes over the training split)")
+    parser.add_argument("--batch-size", dest="batch_size", type=int, default=d.batch_size, metavar="B", help="minibatch size (samples)")
+    parser.add_argument("--seed", type=int, default=d.seed, metavar="S", help="seed of the weights, the shuffling and the split, in 0..2**32-1")
+    parser.add_argument("--sample-rate", dest="sample_rate", type=float, default=None, metavar="HZ",
+                        help="sample rate (Hz) of logs whose sidecar declares none (default: 125 Hz)")
     parser.add_argument("--fresh", action="store_true", help="ignore a saved training state in --out and start again")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-plots", action="store_true", help="write no PNG plots")
     return parser
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The `TrainConfig` of parsed arguments (`softforce.config.from_args`)."""
+    return from_args(TrainConfig, args)
 
 
 def train_main(args: argparse.Namespace) -> int:
@@ -410,9 +424,7 @@ def train_main(args: argparse.Namespace) -> int:
     `UsageError` and `SoftforceError` propagate for the command line to map to exit
     codes 2 and 1.
     """
-    config = load_config(TrainConfig, args.config) if getattr(args, "config", None) else TrainConfig()
-    overrides = {k: v for k, v in (("epochs", args.epochs), ("batch_size", args.batch_size), ("seed", args.seed)) if v is not None}
-    config = dataclasses.replace(config, **overrides)
+    config = config_from_args(args)
     summary = run_train(
         args.data, args.out, config, sample_rate_hz=args.sample_rate,
         progress=not getattr(args, "no_progress", False), resume=not getattr(args, "fresh", False),
@@ -426,17 +438,20 @@ def train_main(args: argparse.Namespace) -> int:
     print(f"test MAE {m['test_mae_mps']:.3g} m/s, max abs error {m['test_max_abs_error_mps']:.3g} m/s "
           f"(target {TARGET_MAE_MPS:g}; previous-velocity baseline {m['naive_previous_velocity_test_mae_mps']:.3g})")
     print(f"model: {summary['model_dir']}")
+    print(f"outputs in {summary['out_dir']}/ (model/, metrics.json, history.csv, "
+          f"{'' if getattr(args, 'no_plots', False) else '*.png, '}config.json, manifest.json)")
     return 0
 
 
-def _main(argv=None) -> int:  # python -m softforce.train, until the CLI mounts it
-    parser = add_train_arguments(argparse.ArgumentParser(prog="softforce train", description=__doc__.splitlines()[0]))
-    args = parser.parse_args(argv)
-    try:
-        return train_main(args)
-    except (UsageError, SoftforceError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return e.exit_code
+add_arguments = add_train_arguments
+main = train_main
+CONFIG_CLASS = TrainConfig
+
+
+def _main(argv=None) -> int:  # python -m softforce.train: the same as softforce train
+    from .cli import main as cli_main
+
+    return cli_main(["train", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -48,13 +48,13 @@ import numpy as np
 
 from . import trajectories as tr
 from ._io import OutputLock, atomic_savefig, atomic_write_json, write_manifest
-from .config import to_dict
+from .config import check_fields, from_args, to_dict
 from .contact import default_sponge
 from .control import FeedforwardParams, FeedforwardPIController, PController, PIController, PIParams, PParams
 from .errors import SoftforceError, UsageError, check_range
 from .rollout import SafetyLimits, rollout
 from .sensors import SensorParams
-from .sweep import KI_RANGE, KP_RANGE, _scaled_sponge, parse_reference
+from .sweep import KI_RANGE, KP_RANGE, REFERENCES, _scaled_sponge, parse_reference
 
 __all__ = [
     "TuneConfig",
@@ -73,6 +73,7 @@ __all__ = [
     "measure_gradient_cost",
     "benchmark",
     "add_arguments",
+    "config_from_args",
     "main",
 ]
 
@@ -132,15 +133,16 @@ class TuneConfig:
     seed: int = 0
 
     def __post_init__(self):
+        check_fields(self)
         if self.controller not in CONTROLLERS:
             raise UsageError(f"controller must be one of {', '.join(CONTROLLERS)} (got {self.controller!r})")
         if self.sensors not in SENSORS:
             raise UsageError(f"sensors must be one of {', '.join(SENSORS)} (got {self.sensors!r})")
         parse_reference(self.reference)
-        for name, low in (("n_steps", 2), ("iterations", 1), ("batch", 1), ("seed", 0)):
+        for name, low, high in (("n_steps", 2, 10**6), ("iterations", 1, 10**7), ("batch", 1, 2**20), ("seed", 0, 2**32 - 1)):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
-                raise UsageError(f"TuneConfig.{name} must be an integer >= {low} (got {v!r})")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not low <= v <= high:
+                raise UsageError(f"TuneConfig.{name} must be an integer >= {low} and <= {high} (got {v!r})")
         check_range("TuneConfig.learning_rate", self.learning_rate, 0.0, 10.0, low_inclusive=False)
         check_range("TuneConfig.final_lr_fraction", self.final_lr_fraction, 0.0, 1.0, low_inclusive=False)
         check_range("TuneConfig.b1", self.b1, 0.0, 1.0, high_inclusive=False)
@@ -149,10 +151,7 @@ class TuneConfig:
         check_range("TuneConfig.init_kp", self.init_kp, 0.0, 1.0, low_inclusive=False)
         check_range("TuneConfig.init_ki", self.init_ki, 0.0, 10.0, low_inclusive=False)
         check_range("TuneConfig.init_ff_scale", self.init_ff_scale, 0.0, 10.0, low_inclusive=False)
-        try:
-            lo, hi = self.stiffness_range
-        except (TypeError, ValueError):
-            raise UsageError(f"TuneConfig.stiffness_range must be a pair (low, high) (got {self.stiffness_range!r})") from None
+        lo, hi = self.stiffness_range  # a pair: check_fields
         check_range("TuneConfig.stiffness_range", (lo, hi), 0.0, 100.0, low_inclusive=False)
         if lo > hi:
             raise UsageError(f"TuneConfig.stiffness_range must have low <= high (got {self.stiffness_range!r})")
@@ -596,48 +595,70 @@ def _plot_history(path: Path, res: TuneResult) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``softforce tune`` options; those that set a `TuneConfig` field have its name as dest."""
     d = TuneConfig()
-    p.add_argument("--out", required=True, help="output folder (tuned.json, history.png, manifest.json)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (tuned.json, history.png, config.json, manifest.json)")
     p.add_argument("--controller", choices=CONTROLLERS, default=d.controller, help="P or PI (with --model: P+FF or PI+FF)")
-    p.add_argument("--reference", default=d.reference, help="study reference of the cost, shape/which")
-    p.add_argument("--steps", type=int, default=d.n_steps, help="samples per rollout (3300 = one trial)")
-    p.add_argument("--sensors", choices=SENSORS, default=d.sensors, help="sensor model in the loop")
-    p.add_argument("--iterations", type=int, default=d.iterations, help="Adam steps")
-    p.add_argument("--batch", type=int, default=d.batch, help="rollouts averaged per step")
-    p.add_argument("--lr", type=float, default=d.learning_rate, help="initial Adam step (log-gain units)")
-    p.add_argument("--init-kp", type=float, default=d.init_kp, help="initial kp (m/s per N)")
-    p.add_argument("--init-ki", type=float, default=d.init_ki, help="initial ki (m/s per N s)")
-    p.add_argument("--stiffness-range", default=None, metavar="LO,HI",
-                   help="robust tuning: sponge stiffness scales drawn log-uniformly in [LO, HI]")
-    p.add_argument("--model", default=None, help="a neural sponge model folder: tune P/PI + feedforward and its ff_scale")
+    p.add_argument("--reference", default=d.reference, help="study reference of the cost, shape/which: one of " + ", ".join(REFERENCES))
+    p.add_argument("--steps", dest="n_steps", type=int, default=d.n_steps, metavar="N",
+                   help="samples per rollout at 125 Hz (3300 = one 26.4 s trial)")
+    p.add_argument("--sensors", choices=SENSORS, default=d.sensors,
+                   help="sensor model in the loop: noisy (0.03 N noise, 0.1 N quantisation) or ideal")
+    p.add_argument("--iterations", type=int, default=d.iterations, metavar="N", help="Adam steps")
+    p.add_argument("--batch", type=int, default=d.batch, metavar="N", help="rollouts averaged per step")
+    p.add_argument("--lr", dest="learning_rate", type=float, default=d.learning_rate, metavar="LR",
+                   help="initial Adam step, in log-gain units (dimensionless), in (0, 10]; cosine decay to final_lr_fraction of it")
+    p.add_argument("--init-kp", dest="init_kp", type=float, default=d.init_kp, metavar="KP", help="initial kp (m/s per N), in (0, 1]")
+    p.add_argument("--init-ki", dest="init_ki", type=float, default=d.init_ki, metavar="KI", help="initial ki (m/s per N s), in (0, 10]")
+    p.add_argument("--stiffness-range", dest="stiffness_range", default=None, metavar="LO,HI",
+                   help="robust tuning: sponge stiffness scales (dimensionless multipliers) drawn log-uniformly "
+                        "in [LO, HI] (default: 1,1, the nominal sponge)")
+    p.add_argument("--model", default=None, metavar="DIR",
+                   help="a neural sponge model folder: tune P/PI + feedforward and its ff_scale (default: no feedforward)")
     p.add_argument("--seed", type=int, default=d.seed, help="seed of the noise and the sponge draws")
-    p.add_argument("--gradient-seeds", type=int, default=16, help="seeds of the gradient statistics in the report")
+    p.add_argument("--gradient-seeds", type=int, default=16, metavar="N", help="seeds of the gradient statistics in the report")
     p.add_argument("--benchmark", action="store_true",
                    help="also run the 32 x 32 x 8 grid search and compare on held-out seeds (benchmark.json)")
 
 
+def _pair(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--stiffness-range must be LO,HI with numbers (got {text!r})") from None
+    return lo, hi
+
+
+CONFIG_CLASS = TuneConfig
+
+
+def config_from_args(args) -> TuneConfig:
+    """The `TuneConfig` of parsed arguments (`softforce.config.from_args`); ``LO,HI`` is parsed here."""
+    return from_args(TuneConfig, args, convert={"stiffness_range": _pair})
+
+
 def main(args) -> int:
-    rng = (1.0, 1.0)
-    if args.stiffness_range:
-        try:
-            lo, hi = (float(v) for v in args.stiffness_range.split(","))
-        except ValueError:
-            raise UsageError(f"--stiffness-range must be LO,HI with numbers (got {args.stiffness_range!r})") from None
-        rng = (lo, hi)
-    cfg = TuneConfig(controller=args.controller, reference=args.reference, n_steps=args.steps, sensors=args.sensors,
-                     iterations=args.iterations, batch=args.batch, learning_rate=args.lr, init_kp=args.init_kp,
-                     init_ki=args.init_ki, stiffness_range=rng, seed=args.seed)
+    from tqdm import tqdm
+
+    cfg = config_from_args(args)
+    if isinstance(args.gradient_seeds, bool) or not isinstance(args.gradient_seeds, int) or not 2 <= args.gradient_seeds <= 4096:
+        raise UsageError(f"--gradient-seeds must be an integer in 2..4096 (got {args.gradient_seeds!r})")
     if args.benchmark and args.model:
         raise UsageError("--benchmark compares P/PI gains with the grid search; drop --model")
     ff = _load_ff(args.model) if args.model else None
     out = Path(args.out)
     with OutputLock(out):
         write_manifest(out, to_dict(cfg) | {"model": args.model}, seed=cfg.seed)
+        atomic_write_json(out / "config.json", to_dict(cfg))
         res = tune(cfg, ff=ff, progress=True)
-        keys = jax.random.split(jax.random.key(10_000 + cfg.seed), 8)
-        held = evaluate(cfg, res.gains, keys, ff=ff)
-        stats = {"initial": gradient_statistics(cfg, initial_theta(cfg, ff is not None), args.gradient_seeds, ff=ff),
-                 "tuned": gradient_statistics(cfg, res.theta, args.gradient_seeds, ff=ff)}
+        with tqdm(total=3, desc="report", unit="stage") as bar:  # held-out cost, gradient statistics at start and end
+            keys = jax.random.split(jax.random.key(10_000 + cfg.seed), 8)
+            held = evaluate(cfg, res.gains, keys, ff=ff)
+            bar.update(1)
+            stats = {"initial": gradient_statistics(cfg, initial_theta(cfg, ff is not None), args.gradient_seeds, ff=ff)}
+            bar.update(1)
+            stats["tuned"] = gradient_statistics(cfg, res.theta, args.gradient_seeds, ff=ff)
+            bar.update(1)
         doc = {"gains": res.gains, "heldout_cost": float(held.mean()), "heldout_seeds": 8, "rollouts": res.rollouts,
                "wall_s": res.wall_s, "compile_s": res.compile_s, "skipped_steps": res.skipped_steps,
                "gradient_statistics": stats, "history": res.history, "config": to_dict(cfg)}
@@ -649,4 +670,5 @@ def main(args) -> int:
               + f"; held-out cost {doc['heldout_cost']:.5g} N^2; {res.rollouts} rollouts in {res.wall_s:.1f} s")
         if args.benchmark:
             atomic_write_json(out / "benchmark.json", benchmark(cfg))
+    print(f"outputs in {out}/ (tuned.json, history.png, {'benchmark.json, ' if args.benchmark else ''}config.json, manifest.json)")
     return 0
