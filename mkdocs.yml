@@ -93,6 +93,7 @@ nav:
       - Tune gains by gradient: howto/tune.md
       - Identify a sponge: howto/identify.md
       - On a GPU, several GPUs or hosts: howto/gpu-and-multi-gpu.md
+      - Take a controller to a real UR10: robot.md
   - The study in simulation:
       - Reproduction: reproduction.md
       - "Tables: paper scale, H200": results/reproduce_paper_h200_tables.md
@@ -100,6 +101,7 @@ nav:
   - Beyond the study:
       - Sweeps, tuning, identification, population: beyond.md
       - "Population actor-critic, CPU": results/population_ac_cpu.md
+      - "Robustness, CPU": results/robustness_cpu.md
   - Performance: performance.md
   - Dependencies: dependencies.md
   - API reference:
@@ -122,12 +124,15 @@ nav:
           - Closed loop: api/rollout.md
           - Metrics: api/metrics.md
           - Real-time loop: api/online.md
+          - Robots: api/robot.md
       - Experiments:
           - The study: api/reproduce.md
           - Sweeps: api/sweep.md
           - Gradient tuning: api/tune.md
           - Identification: api/identify.md
           - Population actor-critic: api/population.md
+          - Robustness: api/robustness.md
+          - Rendering: api/render.md
       - Infrastructure:
           - Command line: api/cli.md
           - Configuration: api/config.md
