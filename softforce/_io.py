@@ -134,8 +134,28 @@ def versions() -> dict:
     return out
 
 
+_COMMAND_LINE: list[str] | None = None
+
+
+def set_command_line(argv) -> None:
+    """Record the command line of this run for `write_manifest` (`softforce.cli.main` calls it).
+
+    Without it the manifest holds ``sys.argv``, which is not the command when
+    `softforce.cli.main` is called with its own argument list (tests, notebooks).
+    """
+    global _COMMAND_LINE
+    _COMMAND_LINE = None if argv is None else [str(a) for a in argv]
+
+
 def write_manifest(out_dir: str | os.PathLike, config: dict, *, seed=None, name: str = "manifest.json") -> None:
-    """Write the configuration, seed, versions and command line of a run next to its outputs."""
+    """Write the configuration, seed, versions and command line of a run next to its outputs.
+
+    Args:
+      out_dir: the run's output folder.
+      config: the run's full configuration (JSON-ready).
+      seed: its master seed (None for a command that draws no random numbers).
+      name: file name in `out_dir`.
+    """
     import jax
 
     atomic_write_json(
@@ -144,7 +164,8 @@ def write_manifest(out_dir: str | os.PathLike, config: dict, *, seed=None, name:
             "config": config,
             "seed": seed,
             "versions": versions(),
-            "command_line": sys.argv,
+            "command_line": list(sys.argv) if _COMMAND_LINE is None else _COMMAND_LINE,
+            "cwd": os.getcwd(),
             "devices": [str(d) for d in jax.devices()],
             "created_unix_s": time.time(),
         },
