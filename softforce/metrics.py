@@ -5,7 +5,9 @@ mean squared error (N^2, `force_mse`). For steps (`step_metrics`) it reports,
 for each step of a trial, the transition period in samples from the step's
 onset until ``|e| < 1 N`` (its definition of steady state), their mean, and the
 MSE in steady state. `count_events` counts events such as contact losses from a
-boolean flag series (rising edges, not flagged samples).
+boolean flag series (rising edges, not flagged samples). `fault_metrics` counts,
+per rollout, the samples each injected fault acted on, the contact losses and the
+protective stops (`softforce.sensors` fault flags, `softforce.rollout.Trace`).
 
 All functions are pure JAX (``jax.jit`` and ``jax.vmap`` work; step onsets are
 integer arrays of static length and may be traced), and accept numpy inputs.
@@ -34,6 +36,8 @@ __all__ = [
     "force_mse",
     "step_metrics",
     "count_events",
+    "FaultMetrics",
+    "fault_metrics",
     "STEADY_STATE_THRESHOLD_N",
     "TRANSITION_MODES",
 ]
@@ -269,3 +273,59 @@ def count_events(flags, *, axis: int = -1, count_initial: bool = True) -> jax.Ar
     if count_initial:
         rising = rising + f[..., 0].astype(jnp.int32)
     return rising
+
+
+@struct.dataclass
+class FaultMetrics:
+    """What went wrong in a rollout, counted (see `fault_metrics`).
+
+    Attributes:
+      fault_samples: () int, samples with any fault flag.
+      samples_by_fault: (n_kinds,) int, samples flagged with each fault, in the order of
+        `softforce.sensors.FAULT_KINDS` (force dropout, force spike, position spike,
+        latency jitter, sponge slid, stiffer sponge, contact loss).
+      contact_losses: () int, contact-loss events (the tool leaving the sponge; a trial
+        starting out of contact does not count).
+      protective_stops: () int, protective stops (0 or 1 per trial: the arm stays stopped).
+    """
+
+    fault_samples: jax.Array
+    samples_by_fault: jax.Array
+    contact_losses: jax.Array
+    protective_stops: jax.Array
+
+
+def fault_metrics(fault, contact, stopped, *, axis: int = -1) -> FaultMetrics:
+    """Count fault-flagged samples, contact losses and protective stops of rollouts.
+
+    Args:
+      fault: int bit fields of `softforce.sensors.FAULT_*` flags (`Trace.fault`), time along `axis`.
+      contact: bool, tool touching the sponge (`Trace.contact`), same shape.
+      stopped: bool, protective stop active (`Trace.stopped`), same shape.
+      axis: time axis (static), the last by default.
+
+    Returns:
+      `FaultMetrics`, each field of the input shape without `axis` (plus the kinds axis
+      last for `samples_by_fault`).
+
+    Examples:
+      >>> import numpy as np
+      >>> fault = np.array([0, 1, 1, 64, 64, 0])      # two dropouts, then a forced contact loss
+      >>> contact = np.array([1, 1, 1, 0, 0, 1], bool)
+      >>> stopped = np.zeros(6, bool)
+      >>> m = fault_metrics(fault, contact, stopped)
+      >>> int(m.fault_samples), m.samples_by_fault.tolist(), int(m.contact_losses), int(m.protective_stops)
+      (4, [2, 0, 0, 0, 0, 0, 2], 1, 0)
+    """
+    from .sensors import FAULT_KINDS
+
+    _broadcast_shape(fault=fault, contact=contact, stopped=stopped)
+    f = jnp.moveaxis(jnp.asarray(fault).astype(jnp.int32), axis, -1)
+    bits = jnp.asarray(list(FAULT_KINDS), jnp.int32)
+    by_kind = jnp.sum((f[..., None] & bits) != 0, axis=-2, dtype=jnp.int32)
+    return FaultMetrics(
+        fault_samples=jnp.sum(f != 0, axis=-1, dtype=jnp.int32),
+        samples_by_fault=by_kind,
+        contact_losses=count_events(~jnp.asarray(contact, bool), axis=axis, count_initial=False),
+        protective_stops=count_events(stopped, axis=axis),
+    )

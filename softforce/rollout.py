@@ -4,6 +4,12 @@
 and keys. Trials can run back to back on the same sponge (`rollout_trials`), so
 its memory carries over as on the real cell.
 
+Health is reported per environment, never by raising inside jit: a NaN or inf
+anywhere in the loop (controller output, physics, a reading) sets the plant's
+sticky `STATUS_NONFINITE` bit and freezes its physics, so nothing non-finite
+reaches the trace; `RolloutResult.first_bad_step` is the sample where it first
+appeared. After a vmapped batch, `failures` lists the flagged environments by index.
+
 Examples:
   >>> import jax
   >>> from softforce.plants import AxisPlant
@@ -28,7 +34,7 @@ from flax import struct
 from .control import ControlInput, Controller
 from .plants.base import STATUS_PROTECTIVE_STOP, Plant, PlantParams
 
-__all__ = ["SafetyLimits", "Trace", "RolloutResult", "rollout", "rollout_trials"]
+__all__ = ["SafetyLimits", "Trace", "RolloutResult", "Failure", "rollout", "rollout_trials", "failures"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,13 +61,16 @@ class Trace:
       force_ref_n: reference force (N).
       z_m: measured position (m).
       z_ref_m: reference position (m).
-      v_cmd_mps: commanded velocity after the clamp (m/s).
+      v_cmd_mps: commanded velocity after the clamp (m/s); a non-finite command is
+        recorded as 0 (the plant flags it and halts).
       force_true_n: true contact force of the simulator (N).
       depth_m: true tool depth below the undeformed sponge top (m).
       surface_m: true depth of the sponge surface (m).
       contact: tool touching the sponge.
       stopped: protective stop active.
       status: plant health bit field (sticky).
+      fault: `softforce.sensors.FAULT_*` bits of the faults behind the readings at t
+        (force_n, z_m): sensor faults on them and cell faults of the period that produced them.
     """
 
     force_n: jax.Array
@@ -75,6 +84,7 @@ class Trace:
     contact: jax.Array
     stopped: jax.Array
     status: jax.Array
+    fault: jax.Array
 
 
 @struct.dataclass
@@ -151,14 +161,15 @@ def rollout(
         ctrl_state = controller.init(ctrl_params, k_ctrl)
 
     def body(carry, xs):
-        pstate, cstate, force_n, z_m, stopped, stop_step = carry
+        pstate, cstate, force_n, z_m, fault, stopped, stop_step = carry
         fr, zr, zrr = xs
         t = pstate.step
         inp = ControlInput(force_n=force_n, z_m=z_m, force_ref_n=fr, z_ref_m=zr, z_ref_rate_mps=zrr, step=t, active=~stopped)
         cstate, v = controller.step(ctrl_params, cstate, inp)
         v = jnp.clip(v, -safety.max_speed_mps, safety.max_speed_mps)
         v = jnp.where(stopped, 0.0, v)
-        pstate, obs = plant.step(plant_params, pstate, v)
+        pstate, obs = plant.step(plant_params, pstate, v)  # flags a non-finite v
+        v = jnp.where(jnp.isfinite(v), v, 0.0)
         trip = (~stopped) & (jnp.abs(obs.force_n) > safety.max_force_n)
         stop_step = jnp.where(trip, t, stop_step)
         rec = Trace(
@@ -173,12 +184,14 @@ def rollout(
             contact=obs.contact,
             stopped=stopped,
             status=obs.status,
+            fault=fault,
         )
-        return (pstate, cstate, obs.force_n, obs.z_m, stopped | trip, stop_step), rec
+        return (pstate, cstate, obs.force_n, obs.z_m, obs.fault, stopped | trip, stop_step), rec
 
     zero = jnp.zeros(())
-    init = (plant_state, ctrl_state, zero, zero, jnp.zeros((), bool), jnp.full((), -1, jnp.int32))
-    (pstate, cstate, _, _, stopped, stop_step), trace = jax.lax.scan(body, init, (f_ref, z_ref, z_ref_rate))
+    no_fault = jnp.zeros((), jnp.int32)
+    init = (plant_state, ctrl_state, zero, zero, no_fault, jnp.zeros((), bool), jnp.full((), -1, jnp.int32))
+    (pstate, cstate, _, _, _, stopped, stop_step), trace = jax.lax.scan(body, init, (f_ref, z_ref, z_ref_rate))
     status = pstate.status | jnp.where(stopped, STATUS_PROTECTIVE_STOP, 0).astype(jnp.int32)
     return RolloutResult(
         trace=trace,
@@ -250,3 +263,68 @@ def rollout_trials(
         first_bad_step=pstate.first_bad_step,
         stop_step=stop_step,
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class Failure:
+    """One flagged environment of a batch (see `failures`).
+
+    Attributes:
+      index: flat index of the environment in the batch (row-major over the batch axes).
+      status: its status bit field (`softforce.plants.describe_status`).
+      first_bad_step: sample where a NaN, inf or divergence first appeared (-1: none, e.g. a
+        protective stop alone).
+      stop_step: sample of the protective stop (-1: none).
+      text: one line naming all of it.
+    """
+
+    index: int
+    status: int
+    first_bad_step: int
+    stop_step: int
+    text: str
+
+
+def failures(result: RolloutResult, *, include_stops: bool = True) -> list[Failure]:
+    """The environments of a (vmapped) `RolloutResult` whose status is not ok, by index.
+
+    Call it on the host after the jitted batch.
+
+    Args:
+      result: a `RolloutResult`, batched over any number of leading axes (or a single one).
+      include_stops: list environments whose only flag is a protective stop (the safety
+        limits catching a controller); False lists NaN, inf and divergence only.
+
+    Returns:
+      A `Failure` per flagged environment, in index order.
+
+    Examples:
+      >>> import numpy as np
+      >>> r = RolloutResult(trace=None, plant_state=None, ctrl_state=None, status=np.array([0, 1, 4]),
+      ...                   first_bad_step=np.array([-1, 50, -1]), stop_step=np.array([-1, -1, 7]))
+      >>> for f in failures(r):
+      ...     print(f.text)
+      environment 1: non-finite state (NaN or inf) first at sample 50
+      environment 2: protective stop (force limit exceeded) at sample 7
+    """
+    import numpy as np
+
+    from .plants.base import describe_status
+
+    shape = np.shape(result.status)
+    status = np.asarray(result.status).reshape(-1)
+    first = np.broadcast_to(np.asarray(result.first_bad_step), shape).reshape(-1)
+    stop = np.broadcast_to(np.asarray(result.stop_step), shape).reshape(-1)
+    out = []
+    for i in np.flatnonzero(status != 0):
+        s = int(status[i])
+        health = s & ~STATUS_PROTECTIVE_STOP
+        if not health and not include_stops:
+            continue
+        parts = []
+        if health:
+            parts.append(f"{describe_status(health)} first at sample {int(first[i])}")
+        if s & STATUS_PROTECTIVE_STOP:
+            parts.append(f"{describe_status(STATUS_PROTECTIVE_STOP)} at sample {int(stop[i])}")
+        out.append(Failure(int(i), s, int(first[i]), int(stop[i]), f"environment {int(i)}: " + "; ".join(parts)))
+    return out

@@ -3,8 +3,18 @@
 Both are zeroed at trial start, as the real driver does. The force sensor adds
 Gaussian noise and rounds to its resolution (0.1 N), with a straight-through
 gradient so closed loops stay differentiable; the position adds noise and
-occasional spikes. Faults (dropouts, spikes) are switched on through
-`FaultParams`, all off by default.
+occasional spikes (`SensorParams`: the nominal sensor, on by default, never flagged).
+
+Faults are injected through `FaultParams`, all off by default: force dropouts and
+spikes, position spikes (the measured position only; the physics is untouched),
+latency jitter, a sponge that slides or is swapped for a stiffer one mid-trial, and
+a forced contact loss. Each sample reports which faults acted on it as a bit field
+of `FAULT_*` flags (`softforce.plants.Observation.fault`, `softforce.rollout.Trace.fault`,
+the ``fault`` column of collected logs); `describe_faults` names them.
+
+Examples:
+  >>> describe_faults(FAULT_FORCE_SPIKE | FAULT_CONTACT_LOSS)
+  'force spike; contact loss'
 """
 
 from __future__ import annotations
@@ -15,7 +25,56 @@ from flax import struct
 
 from .errors import check_range
 
-__all__ = ["SensorParams", "FaultParams", "quantize", "validate_sensor", "validate_faults"]
+__all__ = [
+    "SensorParams",
+    "FaultParams",
+    "FAULT_FORCE_DROPOUT",
+    "FAULT_FORCE_SPIKE",
+    "FAULT_POSITION_SPIKE",
+    "FAULT_LATENCY_JITTER",
+    "FAULT_SLIDE",
+    "FAULT_SWAP",
+    "FAULT_CONTACT_LOSS",
+    "FAULT_KINDS",
+    "describe_faults",
+    "quantize",
+    "validate_sensor",
+    "validate_faults",
+]
+
+FAULT_FORCE_DROPOUT = 1
+"""The force reading was lost; the driver repeated the last one."""
+FAULT_FORCE_SPIKE = 2
+"""A spike was added to the force reading."""
+FAULT_POSITION_SPIKE = 4
+"""A spike was added to the measured position (not to the tool)."""
+FAULT_LATENCY_JITTER = 8
+"""The command applied in this period was one sample later than the nominal latency."""
+FAULT_SLIDE = 16
+"""The sponge has slid from its place (from `FaultParams.slide_step` on)."""
+FAULT_SWAP = 32
+"""The sponge has been swapped for a stiffer one (from `FaultParams.swap_step` on)."""
+FAULT_CONTACT_LOSS = 64
+"""The sponge is pulled away from the tool (the forced contact-loss window)."""
+
+FAULT_KINDS = {
+    FAULT_FORCE_DROPOUT: "force dropout",
+    FAULT_FORCE_SPIKE: "force spike",
+    FAULT_POSITION_SPIKE: "position spike",
+    FAULT_LATENCY_JITTER: "latency jitter",
+    FAULT_SLIDE: "sponge slid",
+    FAULT_SWAP: "stiffer sponge",
+    FAULT_CONTACT_LOSS: "contact loss",
+}
+"""Every fault flag and its name, in bit order."""
+
+
+def describe_faults(bits: int) -> str:
+    """Names of the faults in a `FAULT_*` bit field, ``"none"`` for 0."""
+    bits = int(bits)
+    if bits == 0:
+        return "none"
+    return "; ".join(text for bit, text in FAULT_KINDS.items() if bits & bit)
 
 
 @struct.dataclass
@@ -46,6 +105,8 @@ class SensorParams:
 class FaultParams:
     """Faults injected into the simulated cell; all off by default.
 
+    A pytree: vmap a batch of fault configurations like any other plant parameter.
+
     Attributes:
       force_dropout_prob: probability per sample that the force reading is lost
         (the driver then repeats the last reading).
@@ -59,6 +120,8 @@ class FaultParams:
       loss_step: sample at which the sponge is pulled away for `loss_samples` samples (-1: never).
       loss_samples: duration of the forced contact loss (samples).
       loss_m: how far the sponge is pulled away during the loss (m).
+      position_spike_prob: probability per sample of a spike on the measured position.
+      position_spike_m: magnitude of a position spike (m), random sign; the tool does not move.
     """
 
     force_dropout_prob: jax.Array = 0.0
@@ -72,6 +135,8 @@ class FaultParams:
     loss_step: jax.Array = -1
     loss_samples: jax.Array = 60
     loss_m: jax.Array = 0.02
+    position_spike_prob: jax.Array = 0.0
+    position_spike_m: jax.Array = 0.002
 
 
 def quantize(x, resolution):
@@ -90,9 +155,12 @@ def validate_sensor(p: SensorParams, where="SensorParams") -> None:
 
 
 def validate_faults(p: FaultParams, where="FaultParams") -> None:
-    for name in ["force_dropout_prob", "force_spike_prob", "latency_jitter_prob"]:
+    for name in ["force_dropout_prob", "force_spike_prob", "position_spike_prob", "latency_jitter_prob"]:
         check_range(f"{where}.{name}", getattr(p, name), 0.0, 1.0)
     check_range(f"{where}.force_spike_n", p.force_spike_n, 0.0, 1000.0)
+    check_range(f"{where}.position_spike_m", p.position_spike_m, 0.0, 0.1)
+    check_range(f"{where}.slide_m", p.slide_m, -0.1, 0.1)
+    check_range(f"{where}.loss_m", p.loss_m, 0.0, 0.5)
     check_range(f"{where}.swap_stiffness_factor", p.swap_stiffness_factor, 0.0, 100.0, low_inclusive=False)
     check_range(f"{where}.loss_samples", p.loss_samples, 0, None)
     for name in ["slide_step", "swap_step", "loss_step"]:

@@ -1,4 +1,4 @@
-"""The axis plant: equilibrium at reset, latency, vmapped domain randomisation, faults survived."""
+"""The axis plant: equilibrium at reset, latency, vmapped domain randomisation, bad parameters (faults: test_faults.py)."""
 
 import jax
 import jax.numpy as jnp
@@ -55,29 +55,6 @@ def test_vmap_over_sponges_matches_single():
     single = jax.jit(lambda p: rollout(PLANT, p, PIController(), PIParams(1e-3, 1e-2), jax.random.key(0), force_ref=ref).trace.force_n)(IDEAL)
     np.testing.assert_allclose(out[1], single, atol=1e-6)
     assert not np.allclose(out[0], out[2])
-
-
-FAULTS = {
-    "force dropouts": FaultParams(force_dropout_prob=0.2),
-    "force spikes": FaultParams(force_spike_prob=0.02, force_spike_n=8.0),
-    "latency jitter": FaultParams(latency_jitter_prob=0.3),
-    "sponge slides": FaultParams(slide_step=150, slide_m=0.003),
-    "stiffer sponge": FaultParams(swap_step=150, swap_stiffness_factor=3.0),
-    "contact loss": FaultParams(loss_step=150, loss_samples=60, loss_m=0.02),
-}
-
-
-@pytest.mark.parametrize("name", list(FAULTS))
-def test_faults_are_survived(name):
-    p = PLANT.default_params().replace(faults=FAULTS[name])
-    ref = tr.sinusoid(3.0, 0.25, n_samples=400)
-    out = jax.jit(lambda p: rollout(PLANT, p, PIController(), PIParams(2e-3, 2e-2), jax.random.key(1), force_ref=ref))(p)
-    for field in ("force_n", "z_m", "v_cmd_mps", "force_true_n"):
-        assert np.all(np.isfinite(np.asarray(getattr(out.trace, field))))
-    assert np.all(np.abs(np.asarray(out.trace.v_cmd_mps)) <= 0.05 + 1e-9)
-    assert int(out.status) & 3 == 0  # no NaN, no divergence (a protective stop is allowed)
-    if name == "contact loss":
-        assert not np.all(np.asarray(out.trace.contact[150:210]))
 
 
 @pytest.mark.parametrize(

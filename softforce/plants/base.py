@@ -22,7 +22,20 @@ from flax import struct
 
 from .. import contact as contact_lib
 from ..errors import UsageError, check_range
-from ..sensors import FaultParams, SensorParams, quantize, validate_faults, validate_sensor
+from ..sensors import (
+    FAULT_CONTACT_LOSS,
+    FAULT_FORCE_DROPOUT,
+    FAULT_FORCE_SPIKE,
+    FAULT_LATENCY_JITTER,
+    FAULT_POSITION_SPIKE,
+    FAULT_SLIDE,
+    FAULT_SWAP,
+    FaultParams,
+    SensorParams,
+    quantize,
+    validate_faults,
+    validate_sensor,
+)
 
 __all__ = [
     "CONTROL_DT_S",
@@ -55,6 +68,9 @@ _STATUS_TEXT = {
 DIVERGED_DEPTH_M = 0.2
 DIVERGED_FORCE_N = 1.0e4
 CONTACT_FORCE_THRESHOLD_N = 0.05
+# Position-spike faults draw from a stream folded off the state's key, so adding them left
+# every other random stream (sensor noise, force faults, jitter) bitwise as it was.
+_POSITION_FAULT_STREAM = 0x5F
 
 
 def describe_status(status: int) -> str:
@@ -137,6 +153,8 @@ class Observation:
       surface_m: depth of the sponge top (m).
       contact: True while the tool touches the sponge.
       status: health bit field (`STATUS_*`), sticky.
+      fault: `softforce.sensors.FAULT_*` bits of the faults that acted on this period and its
+        readings (0: none); not sticky.
     """
 
     force_n: jax.Array
@@ -146,6 +164,7 @@ class Observation:
     surface_m: jax.Array
     contact: jax.Array
     status: jax.Array
+    fault: jax.Array
 
 
 @struct.dataclass
@@ -271,12 +290,16 @@ class Plant:
         key, k_jit, k_fn, k_zn, k_zs, k_zsgn, k_drop, k_fs, k_fsgn = jax.random.split(state.key, 9)
 
         buf = state.cmd_buffer.at[t % MAX_LATENCY_STEPS].set(jnp.asarray(v_cmd_mps, dtype=state.cmd_buffer.dtype))
-        late = params.latency_steps + (jax.random.uniform(k_jit) < faults.latency_jitter_prob).astype(jnp.int32)
+        jitter = jax.random.uniform(k_jit) < faults.latency_jitter_prob
+        late = params.latency_steps + jitter.astype(jnp.int32)
         late = jnp.minimum(late, MAX_LATENCY_STEPS - 1)  # slots not yet written hold 0: no command yet
+        jitter = jitter & (late > params.latency_steps)
         v_applied = buf[(t - late) % MAX_LATENCY_STEPS]
 
-        law = _tree_where((faults.swap_step >= 0) & (t >= faults.swap_step), _scaled_law(params.contact, faults.swap_stiffness_factor), params.contact)
-        offset = jnp.where((faults.slide_step >= 0) & (t >= faults.slide_step), faults.slide_m, 0.0)
+        swapped = (faults.swap_step >= 0) & (t >= faults.swap_step)
+        slid = (faults.slide_step >= 0) & (t >= faults.slide_step)
+        law = _tree_where(swapped, _scaled_law(params.contact, faults.swap_stiffness_factor), params.contact)
+        offset = jnp.where(slid, faults.slide_m, 0.0)
         in_loss = (faults.loss_step >= 0) & (t >= faults.loss_step) & (t < faults.loss_step + faults.loss_samples)
         offset = offset + jnp.where(in_loss, faults.loss_m, 0.0)
 
@@ -295,7 +318,8 @@ class Plant:
 
         sp = params.sensor
         f_meas = force - state.force_zero_n + sp.force_noise_std_n * jax.random.normal(k_fn)
-        f_spike = jnp.where(jax.random.uniform(k_fs) < faults.force_spike_prob, faults.force_spike_n, 0.0)
+        force_spiked = jax.random.uniform(k_fs) < faults.force_spike_prob
+        f_spike = jnp.where(force_spiked, faults.force_spike_n, 0.0)
         f_meas = f_meas + f_spike * jnp.sign(jax.random.uniform(k_fsgn) - 0.5)
         f_meas = quantize(f_meas, sp.force_resolution_n)
         dropped = jax.random.uniform(k_drop) < faults.force_dropout_prob
@@ -303,8 +327,22 @@ class Plant:
         spike = jnp.where(jax.random.uniform(k_zs) < sp.position_spike_prob, sp.position_spike_m, 0.0)
         z_meas = depth - state.z_zero_m + sp.position_noise_std_m * jax.random.normal(k_zn)
         z_meas = z_meas + spike * jnp.sign(jax.random.uniform(k_zsgn) - 0.5)
+        k_pz, k_pzsgn = jax.random.split(jax.random.fold_in(state.key, _POSITION_FAULT_STREAM))
+        z_spiked = jax.random.uniform(k_pz) < faults.position_spike_prob
+        z_fault = jnp.where(z_spiked, faults.position_spike_m, 0.0) * jnp.sign(jax.random.uniform(k_pzsgn) - 0.5)
+        z_meas = z_meas + z_fault
+        fault = (
+            jnp.where(dropped, FAULT_FORCE_DROPOUT, 0)
+            | jnp.where(force_spiked & ~dropped, FAULT_FORCE_SPIKE, 0)
+            | jnp.where(z_spiked, FAULT_POSITION_SPIKE, 0)
+            | jnp.where(jitter, FAULT_LATENCY_JITTER, 0)
+            | jnp.where(slid, FAULT_SLIDE, 0)
+            | jnp.where(swapped, FAULT_SWAP, 0)
+            | jnp.where(in_loss, FAULT_CONTACT_LOSS, 0)
+        ).astype(jnp.int32)
 
         finite = self._physics_finite(physics) & jnp.isfinite(force) & jnp.all(jnp.isfinite(jnp.asarray(v_cmd_mps)))
+        finite &= jnp.isfinite(f_meas) & jnp.isfinite(z_meas)  # e.g. a non-finite fault magnitude
         diverged = (jnp.abs(depth) > DIVERGED_DEPTH_M) | (force > DIVERGED_FORCE_N)
         new_flags = jnp.where(finite, jnp.where(diverged, STATUS_DIVERGED, 0), STATUS_NONFINITE).astype(jnp.int32)
         healthy = (state.status == 0) & (new_flags == 0)
@@ -338,5 +376,6 @@ class Plant:
             surface_m=surface,
             contact=force > CONTACT_FORCE_THRESHOLD_N,
             status=status,
+            fault=fault,
         )
         return new_state, obs
