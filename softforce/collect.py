@@ -5,8 +5,10 @@
 chunk), over a mix of the study's position references and random families
 (sinusoids over frequencies and amplitudes, multi-sines, random steps), with
 per-trial sponge variation and seeds. `softforce collect --out DIR` writes
-``DIR/logs.csv`` (columns t, z, fz, vz_cmd, trial, contact_lost) with its JSON
-sidecar and a manifest.
+``DIR/logs.csv`` (columns t, z, fz, vz_cmd, trial, contact_lost, fault) with its JSON
+sidecar and a manifest. Faults (`softforce.sensors.FaultParams`, none by default) are
+injected with ``collect(cfg, faults=...)``; the ``fault`` column flags each sample
+they acted on and the sidecar records them.
 
 Examples:
   >>> cfg = CollectConfig(n_trials=2, n_samples=400)
@@ -106,15 +108,24 @@ def _references(cfg: CollectConfig, key) -> tuple[tr.Reference, np.ndarray]:
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *refs), fams
 
 
-def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False) -> dict:
+def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, faults=None) -> dict:
     """Run the data collection; returns numpy arrays of shape (n_trials, n_samples).
+
+    Args:
+      cfg: the `CollectConfig`.
+      progress: show a progress bar over the chunks.
+      faults: `softforce.sensors.FaultParams` injected into every trial (default: none).
 
     Returns:
       dict with ``t`` (s), ``z`` (m), ``fz`` (N), ``vz_cmd`` (m/s), ``contact_lost`` (bool),
-      ``z_ref`` (m), ``family`` (index into `FAMILIES`), ``stiffness_scale``, ``status``.
+      ``fault`` (`softforce.sensors.FAULT_*` bits per sample), ``z_ref`` (m), ``family``
+      (index into `FAMILIES`), ``stiffness_scale``, ``status``, and ``faults`` (the injected
+      `FaultParams` as a dict, or None).
     """
     plant = make_plant(cfg.plant)
     base = plant.default_params()
+    if faults is not None:
+        base = base.replace(faults=faults)
     plant.validate(base)
     key = jax.random.key(cfg.seed)
     k_ref, k_sponge, k_run = jax.random.split(key, 3)
@@ -150,10 +161,12 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False) -> 
         "fz": np.asarray(trace.force_n, float),
         "vz_cmd": np.asarray(trace.v_cmd_mps, float),
         "contact_lost": ~np.asarray(trace.contact),
+        "fault": np.asarray(trace.fault, np.int64),
         "z_ref": np.asarray(trace.z_ref_m, float),
         "family": fams,
         "stiffness_scale": np.asarray(scale),
         "status": status,
+        "faults": None if faults is None else to_dict_params(base.faults),
     }
 
 
@@ -174,6 +187,7 @@ def write_collected(out_dir, logs: dict, cfg: CollectConfig) -> Path:
         "stiffness_scale": logs["stiffness_scale"].tolist(),
         "families": [FAMILIES[int(f)] for f in logs["family"]],
         "status": logs["status"].tolist(),
+        "faults": logs.get("faults"),
         "seed": cfg.seed,
         "config": to_dict(cfg),
         "softforce_version": __version__,
@@ -186,6 +200,7 @@ def write_collected(out_dir, logs: dict, cfg: CollectConfig) -> Path:
         vz_cmd=logs["vz_cmd"].reshape(-1),
         trial=np.repeat(np.arange(n_trials), n),
         contact_lost=logs["contact_lost"].reshape(-1).astype(int),
+        fault=logs["fault"].reshape(-1) if "fault" in logs else None,
         meta=meta,
     )
     return path

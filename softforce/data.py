@@ -14,6 +14,8 @@ column             unit  meaning
 ``trial``          -     optional integer trial id; rows of a trial are contiguous
                          (absent: the whole file is trial 0)
 ``contact_lost``   -     optional 0/1 flag (known only in simulation)
+``fault``          -     optional integer >= 0: bit field of the faults injected into
+                         that sample (`softforce.sensors.FAULT_*`; simulation only)
 =================  ====  ==========================================================
 
 Other columns are ignored (a name close to a schema column is refused as a
@@ -79,7 +81,7 @@ __all__ = [
 ]
 
 REQUIRED_COLUMNS = ("t", "z", "fz", "vz_cmd")
-OPTIONAL_COLUMNS = ("trial", "contact_lost")
+OPTIONAL_COLUMNS = ("trial", "contact_lost", "fault")
 FEATURE_NAMES = ("force_n", "z_prev_m", "z_m")
 TARGET_NAME = "v_mps"
 DEFAULT_SAMPLE_RATE_HZ = 125.0
@@ -105,6 +107,8 @@ class Log:
       vz_cmd: commanded velocity (m/s), shape (n,).
       trial: trial id of each row (int64), shape (n,); rows of a trial are contiguous.
       contact_lost: 0/1 flags (bool), shape (n,), or None when the log has no such column.
+      fault: `softforce.sensors.FAULT_*` bit fields (int64), shape (n,), or None when the
+        log has no such column (real logs).
       meta: the sidecar's JSON object ({} without a sidecar).
       sample_rate_hz: the rate the log was validated against (Hz).
       source: where it came from (file path or a description).
@@ -121,6 +125,7 @@ class Log:
     sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ
     source: str = "<memory>"
     ignored_columns: tuple[str, ...] = ()
+    fault: np.ndarray | None = None
 
     @property
     def n_samples(self) -> int:
@@ -145,7 +150,8 @@ class Log:
         """Write this log with `write_log` (CSV + sidecar with `meta`)."""
         meta = dict(self.meta)
         meta.setdefault("sample_rate_hz", self.sample_rate_hz)
-        write_log(path, self.t, self.z, self.fz, self.vz_cmd, trial=self.trial, contact_lost=self.contact_lost, meta=meta)
+        write_log(path, self.t, self.z, self.fz, self.vz_cmd, trial=self.trial, contact_lost=self.contact_lost, meta=meta,
+                  fault=self.fault)
 
 
 def sidecar_path(path: str | os.PathLike) -> Path:
@@ -158,7 +164,7 @@ def _fmt_num(v: float) -> str:
     return repr(float(v))
 
 
-def write_log(path, t, z, fz, vz_cmd, trial=None, contact_lost=None, meta=None) -> None:
+def write_log(path, t, z, fz, vz_cmd, trial=None, contact_lost=None, meta=None, fault=None) -> None:
     """Write a log as CSV plus its JSON sidecar, both atomically.
 
     Args:
@@ -172,6 +178,7 @@ def write_log(path, t, z, fz, vz_cmd, trial=None, contact_lost=None, meta=None) 
       meta: optional JSON-serialisable dict for the sidecar (plant and sponge
         parameters, seed, ...). ``sample_rate_hz`` is filled in from `t` when
         absent; ``softforce_version`` is added.
+      fault: optional fault bit fields (integers >= 0, `softforce.sensors.FAULT_*`), shape (n,).
 
     Raises:
       UsageError: arrays of different lengths, non-finite values, bad flags or meta.
@@ -202,6 +209,12 @@ def write_log(path, t, z, fz, vz_cmd, trial=None, contact_lost=None, meta=None) 
         if cl.shape != (n,) or not np.all(np.isin(cl.astype(float), (0.0, 1.0))):
             raise UsageError(f"write_log: contact_lost must be {n} flags of 0 or 1")
         arrays["contact_lost"] = cl.astype(np.int64)
+    if fault is not None:
+        fl = np.asarray(fault)
+        ok = fl.shape == (n,) and np.all(np.isfinite(fl.astype(float)))
+        if not ok or np.any(fl.astype(float) != np.round(fl.astype(float))) or np.any(fl.astype(float) < 0):
+            raise UsageError(f"write_log: fault must be {n} integers >= 0 (bit fields of softforce.sensors.FAULT_*)")
+        arrays["fault"] = fl.astype(np.int64)
     meta = {} if meta is None else dict(meta)
     if not isinstance(meta, dict):
         raise UsageError(f"write_log: meta must be a dict (got {type(meta).__name__})")
@@ -396,11 +409,20 @@ def read_log(
             r = int(bad[0]) + 1
             raise err(f"contact_lost must be 0 or 1 (got {rows[r - 1][1][index['contact_lost']].strip()!r})", r, "contact_lost", lines[r - 1])
         contact = cl.astype(bool)
+    fault = None
+    if "fault" in data:
+        fl = data["fault"]
+        bad = np.flatnonzero((fl != np.round(fl)) | (fl < 0) | (fl > 2**31 - 1))
+        if bad.size:
+            r = int(bad[0]) + 1
+            raise err(f"fault must be an integer >= 0, a bit field of softforce.sensors.FAULT_* (got "
+                      f"{rows[r - 1][1][index['fault']].strip()!r})", r, "fault", lines[r - 1])
+        fault = fl.astype(np.int64)
 
     log = Log(
         t=data["t"], z=data["z"], fz=data["fz"], vz_cmd=data["vz_cmd"], trial=trial, contact_lost=contact,
         meta=meta, sample_rate_hz=rate, source=str(path),
-        ignored_columns=tuple(h for h in header if h not in index),
+        ignored_columns=tuple(h for h in header if h not in index), fault=fault,
     )
     _check_trials(log, err, lines, rate, rate_source, min_trial_samples, dt_tolerance, "trial" in index)
     return log

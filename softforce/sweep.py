@@ -26,7 +26,8 @@ Outputs in ``DIR``:
   ``steady_state_mse`` (N^2, steps only), ``settled_steps`` (steps only), ``contact_losses``
   (count of contact-loss events), ``max_abs_force_error`` (N), ``status`` (bit field,
   `softforce.plants.describe_status`, plus 4 for a protective stop), ``status_text``,
-  ``stop_step`` (sample of the protective stop, -1 none);
+  ``stop_step`` (sample of the protective stop, -1 none), ``first_bad_step`` (sample where a
+  NaN, inf or divergence first appeared in that rollout, -1 none);
 * ``heatmap_<shape>_<which>.png``: mean MSE over the gains per reference (PI: kp x ki
   heatmap; P: MSE against kp), averaged over sponges and seeds;
 * ``summary.json``: the best gains per reference (lowest mean MSE with no failed rollout);
@@ -92,9 +93,10 @@ METRICS = (
     "max_abs_force_error",
     "status",
     "stop_step",
+    "first_bad_step",
 )
 """Per-rollout metrics, in the order of the CSV columns."""
-_INT_METRICS = ("settled_steps", "contact_losses", "status", "stop_step")
+_INT_METRICS = ("settled_steps", "contact_losses", "status", "stop_step", "first_bad_step")
 _SWEPT = ("kp", "ki", "reference", "stiffness_scale", "recovery_scale", "seed")
 
 
@@ -296,6 +298,7 @@ def make_evaluator(cfg: SweepConfig, plant=None, plant_params=None, safety: Safe
             "max_abs_force_error": jnp.max(jnp.abs(r - f)),
             "status": out.status.astype(jnp.int32),
             "stop_step": out.stop_step.astype(jnp.int32),
+            "first_bad_step": out.first_bad_step.astype(jnp.int32),
         }
 
     mesh = jax.sharding.Mesh(np.asarray(jax.devices() if devices is None else devices), ("sweep",))
@@ -451,6 +454,12 @@ def run_sweep(
     n_failed = int((table["status"] != 0).sum())
     log(f"sweep: {cfg.n_points} rollouts ({int(todo.sum())} chunks computed, {int((~todo).sum())} skipped) on "
         f"{n_dev} device(s); {n_failed} failed; results in {out / 'results.csv'}")
+    unhealthy = np.flatnonzero(table["status"] & ~STATUS_PROTECTIVE_STOP)
+    for i in unhealthy[:5]:
+        log(f"  rollout {i}: {describe_status(int(table['status'][i]) & ~STATUS_PROTECTIVE_STOP)} first at sample "
+            f"{int(table['first_bad_step'][i])}")
+    if len(unhealthy) > 5:
+        log(f"  ... {len(unhealthy) - 5} more with NaN, inf or divergence (status and first_bad_step columns)")
     return summary | {"best": best}
 
 
@@ -473,7 +482,8 @@ def _fmt(v) -> str:
 
 def _write_csv(path: Path, cfg: SweepConfig, points, table) -> None:
     header = ["index", "controller", "kp_mps_per_n", "ki_mps_per_ns", "reference", "shape", "which",
-              "stiffness_scale", "recovery_scale", "seed", *METRICS[:-2], "status", "status_text", "stop_step"]
+              "stiffness_scale", "recovery_scale", "seed", *METRICS[:-3], "status", "status_text", "stop_step",
+              "first_bad_step"]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)
@@ -486,13 +496,13 @@ def _write_csv(path: Path, cfg: SweepConfig, points, table) -> None:
             text = "; ".join(t for t in (text, "protective stop (force limit exceeded)") if t)
         row = [i, cfg.controller, points["kp"][i], points["ki"][i], ref, shape, which,
                points["stiffness_scale"][i], points["recovery_scale"][i], int(points["seed"][i])]
-        for k in METRICS[:-2]:
+        for k in METRICS[:-3]:
             v = table[k][i]
             if k == "settled_steps":
                 row.append("" if v < 0 else int(v))
             else:
                 row.append(int(v) if k in _INT_METRICS else float(v))
-        row += [status, text or "ok", int(table["stop_step"][i])]
+        row += [status, text or "ok", int(table["stop_step"][i]), int(table["first_bad_step"][i])]
         w.writerow([_fmt(v) for v in row])
     atomic_write_text(path, buf.getvalue())
 
