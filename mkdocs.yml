@@ -94,6 +94,7 @@ nav:
       - Identify a sponge: howto/identify.md
       - On a GPU, several GPUs or hosts: howto/gpu-and-multi-gpu.md
       - Take a controller to a real UR10: robot.md
+      - Render a rollout to GIF or MP4: render.md
   - The study in simulation:
       - Reproduction: reproduction.md
       - "Tables: paper scale, H200": results/reproduce_paper_h200_tables.md
