@@ -21,8 +21,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import typing
 
-from .config import did_you_mean, load_file, to_dict, to_toml
+from .config import _coerce, did_you_mean, load_file, to_dict, to_toml
 from .errors import SoftforceError, UsageError
 
 __all__ = ["main", "build_parser", "COMMANDS"]
@@ -93,12 +94,14 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
         text = action.help or ""
         if getattr(action, "softforce_required", False):
             return text + " (required, here or in --config)"
-        if "%(default)" in text or action.default is argparse.SUPPRESS or not action.option_strings:
+        if "%(default)" in text or not action.option_strings or action.dest == "help":
             return text
         if action.nargs == 0:
             return text + " (default: off)"
+        if action.default is argparse.SUPPRESS:
+            return text
         if action.default is None:
-            return text  # its help says what happens without it
+            return text if "default" in text else text + " (default: none)"
         if isinstance(action.default, float):
             return text + f" (default: {action.default:.6g})"
         return super()._get_help_string(action)
@@ -209,6 +212,7 @@ def _merge_config(args, cmd: _Command, p: argparse.ArgumentParser, sub_argv: lis
     if path:
         data = load_file(path)
         fields = [f.name for f in dataclasses.fields(cmd.config_class) if f.init] if cmd.config_class else []
+        hints = typing.get_type_hints(cmd.config_class) if cmd.config_class else {}
         names = {d: d for d in [*fields, *actions]}
         for d, a in actions.items():  # the long option's name too (--trials for n_trials)
             for s in a.option_strings:
@@ -223,15 +227,17 @@ def _merge_config(args, cmd: _Command, p: argparse.ArgumentParser, sub_argv: lis
             if dest in source:
                 raise UsageError(f"{path} sets {dest} twice (as {source[dest]!r} and {key!r})")
             source[dest] = key
-            if dest in given:
-                continue  # the command line wins
             a = actions.get(dest)
             where = f"{path}: {key}"
-            if dest in fields:  # type and range are checked with the whole configuration
-                if a is not None and a.choices is not None and isinstance(value, str) and value not in a.choices:
+            if dest in fields:  # the type here (a flag's syntax allowed), the range with the whole configuration
+                if a is not None and a.choices is not None and value not in a.choices:
                     raise UsageError(f"{where} must be one of {', '.join(map(str, a.choices))} (got {value!r})")
+                if not isinstance(value, str):
+                    _coerce(hints.get(dest), value, f"{cmd.config_class.__name__}.{dest}")
             else:
                 value = _option_value(a, value, where)
+            if dest in given:
+                continue  # the command line wins
             setattr(args, dest, value)
             explicit.add(dest)
     args._explicit = frozenset(explicit)

@@ -741,6 +741,14 @@ def make_dataset(
             samples.append(idx)
     X = np.concatenate(Xs)
     y = np.concatenate(ys)
+    with np.errstate(over="ignore", invalid="ignore"):
+        moments_ok = np.all(np.isfinite(np.std(X, axis=0))) and np.isfinite(np.std(y))
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(y)) and moments_ok):
+        big = max(float(np.max(np.abs(lg.z), initial=0.0)) for lg in logs), max(float(np.max(np.abs(lg.fz), initial=0.0)) for lg in logs)
+        raise UsageError(
+            f"the logs' values are too large to filter and standardise (|z| up to {big[0]:.3g} m, |fz| up to {big[1]:.3g} N): "
+            "the computation overflows; logs must be in SI units (m, N, m/s) with physical magnitudes"
+        )
     n = len(y)
     n_test = int(round(test_fraction * n))
     n_val = int(round(val_fraction * (n - n_test)))
