@@ -19,7 +19,12 @@ __all__ = ["asset_path"]
 
 
 def asset_path(name: str = "") -> Path:
-    """Path of the assets folder, or of the asset `name` in it (e.g. ``"ur10_sponge.xml"``)."""
+    """Path of the assets folder, or of the asset `name` in it (e.g. ``"ur10_sponge.xml"``).
+
+    Examples:
+      >>> asset_path("ur10_sponge.xml").is_file()
+      True
+    """
     try:
         from importlib.resources import files
 

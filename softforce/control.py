@@ -311,6 +311,15 @@ def rbf_features(x, centres_e, centres_i, width_e, width_i, kind: str = "separab
 
     Returns:
       Features, shape (2n,) or (n^2,).
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> ce, ci = jnp.linspace(-2.0, 2.0, 41), jnp.linspace(-1.0, 1.0, 41)   # the study's centres
+      >>> phi = rbf_features(jnp.zeros(2), ce, ci, 0.1, 0.05)
+      >>> phi.shape, float(phi[20])                     # centre 20 of the error axis sits at e = 0
+      ((82,), 1.0)
+      >>> rbf_features(jnp.zeros(2), ce, ci, 0.1, 0.05, kind="product").shape
+      (1681,)
     """
     ge = jnp.exp(-0.5 * ((x[0] - centres_e) / width_e) ** 2)
     gi = jnp.exp(-0.5 * ((x[1] - centres_i) / width_i) ** 2)

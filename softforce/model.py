@@ -168,6 +168,12 @@ def apply(params: NeuralParams, x):
 
     Returns:
       Array of shape (...,), m/s.
+
+    Examples:
+      >>> import jax, jax.numpy as jnp
+      >>> model = SpongeModel.init(jax.random.key(0))    # untrained weights
+      >>> apply(model.params, jnp.zeros((4, 3))).shape   # 4 samples of [force_n, z_prev_m, z_m]
+      (4,)
     """
     h = (x - params.x_mean) / params.x_scale
     n = len(params.kernels)
@@ -379,6 +385,12 @@ def shuffle_indices(key, n: int, rounds: int = 4):
 
     Returns:
       int32 array of shape (n,), a permutation of 0..n-1.
+
+    Examples:
+      >>> import jax
+      >>> perm = shuffle_indices(jax.random.key(0), 10)
+      >>> sorted(perm.tolist()) == list(range(10))
+      True
     """
     if not 1 <= n < 2**24:
         raise UsageError(f"shuffle_indices supports 1 <= n < 2**24 samples (got {n})")
@@ -656,6 +668,14 @@ def save_model(directory: str | os.PathLike, model: SpongeModel, *, extra: dict 
 
     Returns:
       The checkpoint folder.
+
+    Examples:
+      >>> import jax, jax.numpy as jnp, tempfile
+      >>> model = SpongeModel.init(jax.random.key(0))
+      >>> folder = save_model(tempfile.mkdtemp() + "/model", model)
+      >>> x = jnp.array([5.0, 0.001, 0.0012])            # force (N), previous and current z (m)
+      >>> float(apply(load_model(folder).params, x)) == float(apply(model.params, x))
+      True
     """
     from . import __version__
 

@@ -70,7 +70,12 @@ FAULT_KINDS = {
 
 
 def describe_faults(bits: int) -> str:
-    """Names of the faults in a `FAULT_*` bit field, ``"none"`` for 0."""
+    """Names of the faults in a `FAULT_*` bit field, ``"none"`` for 0.
+
+    Examples:
+      >>> describe_faults(FAULT_FORCE_DROPOUT | FAULT_CONTACT_LOSS)
+      'force dropout; contact loss'
+    """
     bits = int(bits)
     if bits == 0:
         return "none"
@@ -140,7 +145,17 @@ class FaultParams:
 
 
 def quantize(x, resolution):
-    """Round `x` to `resolution` with a straight-through gradient (d/dx = 1); resolution 0 is a no-op."""
+    """Round `x` to `resolution` with a straight-through gradient (d/dx = 1); resolution 0 is a no-op.
+
+    Args:
+      x: value (e.g. a force in N).
+      resolution: quantisation step, in the unit of `x` (the force sensor's: 0.1 N).
+
+    Examples:
+      >>> import jax
+      >>> round(float(quantize(1.234, 0.1)), 6), float(jax.grad(quantize)(1.234, 0.1))
+      (1.2, 1.0)
+    """
     r = jnp.maximum(resolution, 1e-12)
     rounded = jnp.where(resolution > 0, jnp.round(x / r) * r, x)
     return x + jax.lax.stop_gradient(rounded - x)

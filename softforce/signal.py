@@ -173,6 +173,10 @@ def filtfilt_padlen(order: int) -> int:
     """Samples of odd padding ``scipy.signal.filtfilt`` adds at each end: 3 * (order + 1).
 
     A signal must be longer than this to be filtered with ``zero_phase=True``.
+
+    Examples:
+      >>> filtfilt_padlen(2)
+      9
     """
     return 3 * (int(order) + 1)
 
@@ -288,6 +292,13 @@ def lowpass_init(coeffs: ButterworthCoeffs, x0=0.0) -> ButterworthState:
 
     Returns:
       `ButterworthState` with ``z`` of shape (..., order).
+
+    Examples:
+      >>> coeffs = butterworth_coeffs(0.5, 125.0, 2)   # 0.5 Hz at 125 Hz, the study's filter
+      >>> state = lowpass_init(coeffs, 2.0)             # at rest on 2.0: the output stays there
+      >>> state, y = lowpass_step(coeffs, state, 2.0)
+      >>> round(float(y), 6)
+      2.0
     """
     x0 = jnp.asarray(x0)
     if not jnp.issubdtype(x0.dtype, jnp.floating):
@@ -305,6 +316,14 @@ def lowpass_step(coeffs: ButterworthCoeffs, state: ButterworthState, x):
 
     Returns:
       ``(state, y)``: the next state and the filtered sample, shaped like `x`.
+
+    Examples:
+      >>> coeffs = butterworth_coeffs(0.5, 125.0, 2)
+      >>> state = lowpass_init(coeffs)                  # zero state; then a unit step
+      >>> for _ in range(3):
+      ...     state, y = lowpass_step(coeffs, state, 1.0)
+      >>> round(float(y), 6)
+      0.001984
     """
     x = jnp.asarray(x)
     dtype = jnp.result_type(x.dtype, state.z.dtype)

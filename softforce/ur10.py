@@ -93,7 +93,12 @@ def joint_index(name: str) -> int:
 
 
 def joint_limit(name: str) -> tuple[float, float]:
-    """(velocity limit rad/s, effort limit N m) of a joint by name."""
+    """(velocity limit rad/s, effort limit N m) of a joint by name.
+
+    Examples:
+      >>> joint_limit("elbow")
+      (3.1416, 150.0)
+    """
     i = joint_index(name)
     return float(JOINT_VELOCITY_LIMITS_RAD_S[i]), float(JOINT_EFFORT_LIMITS_NM[i])
 
@@ -129,12 +134,24 @@ def dh_fk(q) -> np.ndarray:
 
     Returns:
       T (4, 4): rotation and position (m) of DH frame 6 (the flange).
+
+    Examples:
+      >>> import numpy as np
+      >>> np.round(dh_fk(HOME_Q)[:3, 3], 4).tolist()     # flange at home (m)
+      [-0.688, -0.1639, 0.6471]
     """
     return dh_frames(q)[-1]
 
 
 def tool_tip_fk(q) -> np.ndarray:
-    """Tool-tip pose (4x4): the flange frame moved along its z by sensor + tool length (m)."""
+    """Tool-tip pose (4x4): the flange frame moved along its z by sensor + tool length (m).
+
+    Examples:
+      >>> import numpy as np
+      >>> T = tool_tip_fk(HOME_Q)
+      >>> np.round(T[:3, 3], 4).tolist(), np.round(T[:3, 2], 6).tolist() == [0.0, 0.0, -1.0]
+      ([-0.688, -0.1639, 0.5161], True)
+    """
     T = dh_fk(q).copy()
     T[:3, 3] += T[:3, 2] * (SENSOR_LENGTH_M + TOOL_LENGTH_M)
     return T
@@ -147,6 +164,13 @@ def rotation_error(R, R_ref):
     """Rotation vector (rad, world frame) that turns `R` into `R_ref`: log(R_ref R^T).
 
     Small-angle accurate and smooth (uses the skew part, exact direction, angle via atan2).
+
+    Examples:
+      >>> import numpy as np
+      >>> c, s = np.cos(0.1), np.sin(0.1)
+      >>> Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])   # 0.1 rad about z
+      >>> [round(float(v), 6) for v in rotation_error(np.eye(3), Rz)]
+      [0.0, 0.0, 0.1]
     """
     E = R_ref @ R.T
     v = 0.5 * jnp.stack([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
@@ -194,6 +218,13 @@ def cartesian_to_joint_velocity(jac_pos, jac_rot, v_lin, w, damping, qdot_max=No
 
     Returns:
       qdot (nv,) in rad/s.
+
+    Examples:
+      >>> import numpy as np
+      >>> jac_pos, jac_rot = np.eye(3, 6), np.eye(3, 6, k=3)   # a toy 6-joint Jacobian
+      >>> qdot = cartesian_to_joint_velocity(jac_pos, jac_rot, np.array([0.0, 0.0, -0.01]), np.zeros(3), 1e-3)
+      >>> [round(float(v), 6) for v in qdot]
+      [0.0, 0.0, -0.01, 0.0, 0.0, 0.0]
     """
     J = jnp.concatenate([jac_pos, jac_rot], axis=0)
     twist = jnp.concatenate([jnp.asarray(v_lin), jnp.asarray(w)])
