@@ -90,6 +90,7 @@ nav:
       - Conventions, contact, controllers, metrics: concepts.md
       - "Plants: the UR10 in MJX and the axis plant": plants.md
       - The neural sponge model: neural_model.md
+      - Determinism, resuming and numerical health: determinism.md
   - How-tos:
       - Train on your own robot logs: howto/train-on-your-logs.md
       - Run a gain sweep: howto/gain-sweep.md
