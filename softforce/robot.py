@@ -232,7 +232,7 @@ class RTDERobot:
         self.zero_samples, self.zero_ft_sensor, self.pace = zero_samples, bool(zero_ft_sensor), bool(pace)
         self.watchdog_hz = None if watchdog_hz is None else float(watchdog_hz)
         self.stopped, self.stop_reason = False, None
-        self._offsets = None  # (force N, position m) along the axis at the last zero()
+        self._offsets = None  # signed force (N) and position (m) along the axis at the last zero()
         self._t_cycle = None
         self._closed = False
 
