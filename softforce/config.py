@@ -83,10 +83,10 @@ def from_dict(cls, data: dict, *, where: str | None = None):
       ...     kp: float = 1.0
       >>> from_dict(C, {"kp": 2})
       C(kp=2.0)
-      >>> from_dict(C, {"kq": 2})
+      >>> from_dict(C, {"kpp": 2})
       Traceback (most recent call last):
       ...
-      softforce.errors.UsageError: unknown key 'kq' in C; did you mean 'kp'? allowed keys: kp
+      softforce.errors.UsageError: unknown key 'kpp' in C; did you mean 'kp'? allowed keys: kp
     """
     where = where or cls.__name__
     if not isinstance(data, dict):
