@@ -138,9 +138,9 @@ class RTDERobot:
 
     Args:
       host: the robot's IP address; ignored when `control` and `receive` are given.
-      control, receive: ready ``rtde_control.RTDEControlInterface`` and
-        ``rtde_receive.RTDEReceiveInterface`` objects (or stand-ins with the same methods);
-        by default both are created for `host` at ``frequency = 1 / dt_s``.
+      control: a ready ``rtde_control.RTDEControlInterface`` (or a stand-in with the same
+        methods); by default one is created for `host` at ``frequency = 1 / dt_s``.
+      receive: a ready ``rtde_receive.RTDEReceiveInterface`` (or a stand-in), likewise.
       axis: base-frame translation axis of the press, 0 (x), 1 (y) or 2 (z).
       direction: +1 or -1, the sign of the base axis along which the tool presses.
       force_sign: +1 or -1 applied to the TCP force along `axis` (default ``-direction``).
