@@ -6,7 +6,9 @@ chunk), over a mix of the study's position references and random families
 (sinusoids over frequencies and amplitudes, multi-sines, random steps), with
 per-trial sponge variation and seeds. `softforce collect --out DIR` writes
 ``DIR/logs.csv`` (columns t, z, fz, vz_cmd, trial, contact_lost, fault) with its JSON
-sidecar and a manifest. Faults (`softforce.sensors.FaultParams`, none by default) are
+sidecar, a manifest and two plots of the first trial of each family: ``tracking.png``
+(position reference and measured position in mm, force in N, against time in s) and
+``hysteresis.png`` (force in N against depth in mm, the sponge's loops). Faults (`softforce.sensors.FaultParams`, none by default) are
 injected with ``collect(cfg, faults=...)``; the ``fault`` column flags each sample
 they acted on and the sidecar records them.
 
@@ -218,7 +220,7 @@ def to_dict_params(tree) -> dict:
 def add_arguments(p) -> None:
     """The ``softforce collect`` options; those that set a `CollectConfig` field have its name as dest."""
     d = CollectConfig()
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (logs.csv and its sidecar, config.json, manifest.json)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (logs.csv and its sidecar, tracking.png, hysteresis.png, config.json, manifest.json)")
     p.add_argument("--trials", dest="n_trials", type=int, default=d.n_trials, metavar="N", help="number of trials (rollouts), 1..100000")
     p.add_argument("--samples", dest="n_samples", type=int, default=d.n_samples, metavar="N",
                    help="samples per trial at 125 Hz (3300 = 26.4 s), 100..10**6")
@@ -236,15 +238,38 @@ def config_from_args(args) -> CollectConfig:
 CONFIG_CLASS = CollectConfig
 
 
+def _plots(out: Path, logs: dict, csv_path: Path) -> None:
+    """``tracking.png`` (position reference vs measured, force) and ``hysteresis.png`` (force vs depth),
+    for the first trial of each reference family; the depth is the sidecar's preload plus z."""
+    import json
+
+    from . import plots
+    from .data import sidecar_path
+
+    preload_depth_m = float(json.loads(sidecar_path(csv_path).read_text())["preload_depth_m"])
+    first = [int(np.flatnonzero(logs["family"] == f)[0]) for f in range(len(FAMILIES)) if (logs["family"] == f).any()]
+
+    def name(j):
+        return f"trial {j}: {FAMILIES[int(logs['family'][j])]}"
+
+    plots.position_tracking(out / "tracking.png", logs["t"][0],
+                            [(name(j), logs["z_ref"][j], logs["z"][j], logs["fz"][j]) for j in first],
+                            title="data collection: compliance controller on position references")
+    plots.hysteresis(out / "hysteresis.png",
+                     [plots.Loop(name(j), 1e3 * (preload_depth_m + logs["z"][j]), logs["fz"][j]) for j in first],
+                     title=f"collected logs (depth = preload {preload_depth_m * 1e3:.1f} mm + z)")
+
+
 def main(args) -> int:
     cfg = config_from_args(args)
     out = Path(args.out)
     with OutputLock(out):
         logs = collect(cfg, progress=True)
         path = write_collected(out, logs, cfg)
+        _plots(out, logs, path)
         write_manifest(out, to_dict(cfg), seed=cfg.seed)
         atomic_write_json(out / "config.json", to_dict(cfg))
     lost = logs["contact_lost"].mean()
     print(f"wrote {path} ({logs['z'].size} samples, {cfg.n_trials} trials, contact lost in {lost:.1%} of samples)")
-    print(f"outputs in {out}/ (logs.csv, logs.csv.json, config.json, manifest.json)")
+    print(f"outputs in {out}/ (logs.csv, logs.csv.json, tracking.png, hysteresis.png, config.json, manifest.json)")
     return 0

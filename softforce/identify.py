@@ -34,7 +34,8 @@ contact loss take ``d0`` from the sidecar (``--preload sidecar``) or give it.
 
 Outputs in ``DIR``: ``params.json`` (the fitted law, physical units), ``report.json``
 (RMSEs, loss history, errors against the sidecar's sponge when the log declares one),
-``fit.png`` and ``manifest.json``.
+``fit.png`` (force against time), ``hysteresis.png`` (measured and fitted force against depth)
+and ``manifest.json``.
 
 Examples:
   >>> from softforce.contact import default_sponge
@@ -633,6 +634,16 @@ def _plot(path: Path, log, cfg: IdentifyConfig, res: IdentifyResult) -> None:
     with atomic_savefig(path) as tmp:
         fig.savefig(tmp, dpi=90)
     plt.close(fig)
+    from . import plots
+
+    d0_mm = 1e3 * float(res.params["preload_depth_m"])
+    loops = []
+    for j in range(J):
+        n = int((fit[j] | hold[j]).sum())
+        loops += [plots.Loop(f"trial {j}: log", d0_mm + 1e3 * z[j, :n], fz[j, :n], color=f"C{j}"),
+                  plots.Loop(f"trial {j}: fitted {cfg.law}", d0_mm + 1e3 * z[j, :n], pred[j, :n], "dashed", color=f"C{j}")]
+    plots.hysteresis(path.with_name("hysteresis.png"), loops,
+                     title=f"{cfg.law} fit, measured vs fitted (depth = preload {d0_mm:.2f} mm, {res.preload_source}, + z)")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -641,7 +652,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, metavar="CSV",
                    help="log CSV, columns t (s), z (m), fz (N), vz_cmd (m/s)[, trial]; a sidecar LOG.csv.json is read")
     p.add_argument("--out", required=True, metavar="DIR",
-                   help="output folder (params.json, report.json, fit.png, config.json, manifest.json)")
+                   help="output folder (params.json, report.json, fit.png, hysteresis.png, config.json, manifest.json)")
     p.add_argument("--law", choices=LAWS, default=d.law, help="contact law to fit")
     p.add_argument("--branches", dest="n_branches", type=int, default=d.n_branches, metavar="N",
                    help="Maxwell branches of the hysteretic sponge, 1..16")
@@ -695,7 +706,7 @@ def main(args) -> int:
     print(f"identify {cfg.law}: " + ", ".join(f"{k}={_fmt(v)}" for k, v in res.params.items())
           + f" (preload: {res.preload_source}); force RMSE {res.rmse_fit_n:.4g} N fitted, {res.rmse_holdout_n:.4g} N held out "
           f"(start: {res.initial_rmse_holdout_n:.4g} N); {res.wall_s:.1f} s")
-    print(f"outputs in {out}/ (params.json, report.json, fit.png, config.json, manifest.json)")
+    print(f"outputs in {out}/ (params.json, report.json, fit.png, hysteresis.png, config.json, manifest.json)")
     return 0
 
 

@@ -96,7 +96,7 @@ def test_cli_identify_from_csv(tmp_path, capsys):
     report = json.loads((out / "report.json").read_text())
     assert report["samples_held_out"] == 160 and report["rmse_holdout_n"] < report["initial_rmse_holdout_n"]
     assert set(report["relative_error_vs_sidecar_sponge"]) >= {"k_eq_n_per_m", "tau_branch_s"}
-    assert (out / "fit.png").exists() and (out / "manifest.json").exists()
+    assert (out / "fit.png").exists() and (out / "hysteresis.png").exists() and (out / "manifest.json").exists()
     assert "identify hysteretic" in capsys.readouterr().out
     assert cli.main(["identify", "--data", str(tmp_path / "missing.csv"), "--out", str(out)]) == 2
 

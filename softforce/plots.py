@@ -1,0 +1,117 @@
+"""Plots several commands share: hysteresis loops (force vs depth) and position/force tracking.
+
+Each function draws one PNG with unit-labelled axes and writes it atomically
+(`softforce._io.atomic_savefig`). Figures are `matplotlib.figure.Figure` objects on the Agg
+canvas, so no pyplot state is touched and no display is needed.
+
+Examples:
+  >>> import numpy as np, tempfile, pathlib
+  >>> t = np.arange(500) * 0.008
+  >>> z = 0.004 * np.sin(2 * np.pi * 0.5 * t)
+  >>> path = pathlib.Path(tempfile.mkdtemp()) / "loops.png"
+  >>> hysteresis(path, [Loop("trial 0", 6.0 + 1e3 * z, 1300 * z)], title="a sponge")
+  >>> path.stat().st_size > 0
+  True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from ._io import atomic_savefig
+
+__all__ = ["Loop", "hysteresis", "position_tracking"]
+
+DEPTH_LABEL = "depth below the undeformed sponge top (mm)"
+FORCE_LABEL = "force (N, zeroed at trial start)"
+
+
+@dataclasses.dataclass(frozen=True)
+class Loop:
+    """One curve of a hysteresis plot.
+
+    Attributes:
+      label: legend text.
+      depth_mm: tool depth (mm), shape (T,).
+      force_n: force (N), shape (T,).
+      style: ``"solid"`` (measured) or ``"dashed"`` (a model's prediction).
+      color: a matplotlib colour, or None for the next in the cycle.
+    """
+
+    label: str
+    depth_mm: np.ndarray
+    force_n: np.ndarray
+    style: str = "solid"
+    color: str | None = None
+
+
+def _figure(nrows: int, ncols: int, size_in):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size_in)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols, squeeze=False)
+
+
+def _save(fig, path, dpi: int = 90) -> None:
+    fig.tight_layout()
+    with atomic_savefig(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+
+
+def hysteresis(path, loops, *, title: str = "", xlabel: str = DEPTH_LABEL, ylabel: str = FORCE_LABEL) -> None:
+    """Force against depth, one curve per `Loop`; the start of each measured loop marked.
+
+    Loading and unloading at the same depth give different forces in a viscoelastic sponge: the
+    area between the branches is the energy the sponge dissipates per cycle.
+
+    Args:
+      path: the PNG to write.
+      loops: `Loop` objects (measured loops solid, predictions dashed).
+      title: figure title.
+      xlabel, ylabel: axis labels, with units.
+    """
+    fig, ax = _figure(1, 1, (6.4, 4.8))
+    ax = ax[0, 0]
+    for i, lp in enumerate(loops):
+        color = lp.color or f"C{i % 10}"
+        dashed = lp.style == "dashed"
+        ax.plot(lp.depth_mm, lp.force_n, color=color, lw=1.0 if dashed else 0.8, ls="--" if dashed else "-",
+                alpha=1.0 if dashed else 0.8, label=lp.label)
+        if not dashed and len(lp.depth_mm):
+            ax.plot(lp.depth_mm[0], lp.force_n[0], "o", color=color, ms=4)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title((title + "\n" if title else "") + "hysteresis loops (dot: trial start)", fontsize=9)
+    _save(fig, path)
+
+
+def position_tracking(path, t_s, rows, *, title: str = "") -> None:
+    """Position reference vs measured position, and the force, against time: one row per trial.
+
+    Args:
+      path: the PNG to write.
+      t_s: time (s), shape (T,).
+      rows: ``(label, z_ref_m, z_m, force_n)`` per trial, each array shape (T,).
+      title: figure title.
+    """
+    fig, axes = _figure(len(rows), 2, (11, 2.2 * len(rows) + 0.6))
+    for i, (label, z_ref, z, f) in enumerate(rows):
+        a, b = axes[i, 0], axes[i, 1]
+        a.plot(t_s, np.asarray(z_ref) * 1e3, "k--", lw=1.0, label="reference")
+        a.plot(t_s, np.asarray(z) * 1e3, lw=0.9, label="measured")
+        a.set_ylabel(f"{label}\nposition z (mm)")
+        a.legend(loc="upper right", fontsize=7)
+        b.plot(t_s, f, lw=0.9, color="tab:red")
+        b.set_ylabel("force (N)")
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    _save(fig, path)
