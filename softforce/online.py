@@ -79,6 +79,8 @@ class OnlineController:
       step: the sample index within the trial to resume at (0 for a new trial); the
         feedforward's warm-up counts it.
       meta: free-form, JSON-ready description carried by `save_controller`.
+
+    The step is compiled at construction (typically well under a second), not at the first sample.
     """
 
     def __init__(self, controller: Controller, params, *, seed: int = 0, learn: bool | None = True, state=None,
@@ -99,6 +101,9 @@ class OnlineController:
         # the fewest host-to-device transfers keep the call short.
         self._step = jax.jit(step_fn)
         self.state = state if state is not None else controller.init(params, jax.random.key(seed))
+        # Compile now (the step is pure: the result is dropped), so that the first sample of a trial is
+        # as fast as the others; on a real arm it comes right after zeroing, with the watchdog armed.
+        jax.block_until_ready(self._step(self.state, np.zeros(7, np.float32)))
         self.t = int(step)
         self.meta = dict(meta or {})
 
