@@ -4,7 +4,7 @@ import numpy as np
 from PIL import Image
 
 from softforce import plots
-from softforce.collect import CollectConfig, _plots, collect, write_collected
+from softforce.collect import FAMILIES, _plots
 
 
 def _png(path):
@@ -25,10 +25,16 @@ def test_hysteresis_and_tracking_png(tmp_path):
 
 
 def test_collect_writes_tracking_and_hysteresis(tmp_path):
-    cfg = CollectConfig(n_trials=5, n_samples=200)
-    logs = collect(cfg)
-    path = write_collected(tmp_path, logs, cfg)
-    _plots(tmp_path, logs, path)
+    """`softforce collect`'s plots, from logs shaped as `collect` returns them (no simulation: fast)."""
+    import json
+
+    n_trials, n = 6, 300
+    t = np.arange(n) * 0.008
+    z_ref = 0.004 * np.sin(2 * np.pi * np.arange(1, n_trials + 1)[:, None] * 0.3 * t)
+    logs = {"t": np.broadcast_to(t, (n_trials, n)), "z_ref": z_ref, "z": 0.8 * z_ref, "fz": 1300.0 * 0.8 * z_ref,
+            "family": np.arange(n_trials) % len(FAMILIES)}
+    (tmp_path / "logs.csv.json").write_text(json.dumps({"preload_depth_m": 0.006}))
+    _plots(tmp_path, logs, tmp_path / "logs.csv")
     for name in ("tracking.png", "hysteresis.png"):
         img = _png(tmp_path / name)
         assert img.shape[0] > 300 and img.std() > 10, name  # drawn, not blank
