@@ -1,4 +1,4 @@
-"""Plots several commands share: hysteresis loops (force vs depth) and position/force tracking.
+"""Plots several commands share: hysteresis loops (force vs depth), position and force tracking.
 
 Each function draws one PNG with unit-labelled axes and writes it atomically
 (`softforce._io.atomic_savefig`). Figures are `matplotlib.figure.Figure` objects on the Agg
@@ -23,7 +23,7 @@ import numpy as np
 
 from ._io import atomic_savefig
 
-__all__ = ["Loop", "hysteresis", "position_tracking"]
+__all__ = ["Loop", "hysteresis", "position_tracking", "force_tracking"]
 
 DEPTH_LABEL = "depth below the undeformed sponge top (mm)"
 FORCE_LABEL = "force (N, zeroed at trial start)"
@@ -110,6 +110,34 @@ def position_tracking(path, t_s, rows, *, title: str = "") -> None:
         a.legend(loc="upper right", fontsize=7)
         b.plot(t_s, f, lw=0.9, color="tab:red")
         b.set_ylabel("force (N)")
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    _save(fig, path)
+
+
+def force_tracking(path, t_s, rows, *, title: str = "") -> None:
+    """Reference vs measured force, and the error, against time: one row per controller setting.
+
+    Args:
+      path: the PNG to write.
+      t_s: time (s), shape (T,).
+      rows: ``(label, force_ref_n, force_n)`` per row, each array shape (T,) (N).
+      title: figure title.
+    """
+    fig, axes = _figure(len(rows), 2, (11, 2.2 * len(rows) + 0.6))
+    for i, (label, ref, f) in enumerate(rows):
+        ref, f = np.asarray(ref), np.asarray(f)
+        a, b = axes[i, 0], axes[i, 1]
+        a.plot(t_s, ref, "k--", lw=1.0, label="reference")
+        a.plot(t_s, f, lw=0.9, label="measured")
+        a.set_ylabel("force (N)")
+        a.set_title(label, fontsize=9)
+        a.legend(loc="upper right", fontsize=7)
+        b.plot(t_s, ref - f, lw=0.8, color="tab:red")
+        b.set_ylabel("error F_r - F (N)")
+        b.set_title(f"MSE {np.mean((ref - f) ** 2):.3g} N$^2$", fontsize=9)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
     if title:

@@ -594,10 +594,34 @@ def _plot_history(path: Path, res: TuneResult) -> None:
     plt.close(fig)
 
 
+def _plot_tracking(path: Path, cfg: TuneConfig, res: TuneResult, ff) -> None:
+    """Force and error of one held-out rollout (exact sponge, axis plant) with the initial and the tuned gains."""
+    from . import plots
+    from .plants import AxisPlant
+
+    plant = AxisPlant()
+    base = _plant_params(cfg, plant, smooth=False)
+    ref = tr.study_force_reference(*parse_reference(cfg.reference), n_samples=cfg.n_steps)
+
+    @jax.jit
+    def trace(gains, key):
+        return rollout(plant, base, *_controller(cfg, gains, ff), key, force_ref=ref).trace
+
+    rows = []
+    for label, gains in (("initial", gains_of(initial_theta(cfg, ff is not None), cfg, ff)), ("tuned", res.gains)):
+        gains = {k: jnp.asarray(v, float) for k, v in gains.items()}
+        out = trace(gains, jax.random.key(20_000 + cfg.seed))
+        text = f"kp {float(gains['kp_mps_per_n']):.3g} m/s/N" + (f", ki {float(gains['ki_mps_per_ns']):.3g} m/s/(N s)"
+                                                                if cfg.controller == "PI" else "")
+        rows.append((f"{label} gains: {text}", out.force_ref_n, out.force_n))
+    plots.force_tracking(path, np.arange(cfg.n_steps) * tr.DT_S, rows,
+                         title=f"{cfg.controller}{'+FF' if ff else ''} on {cfg.reference}, one held-out seed")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``softforce tune`` options; those that set a `TuneConfig` field have its name as dest."""
     d = TuneConfig()
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (tuned.json, history.png, config.json, manifest.json)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (tuned.json, history.png, tracking.png, config.json, manifest.json)")
     p.add_argument("--controller", choices=CONTROLLERS, default=d.controller, help="P or PI (with --model: P+FF or PI+FF)")
     p.add_argument("--reference", default=d.reference, help="study reference of the cost, shape/which: one of " + ", ".join(REFERENCES))
     p.add_argument("--steps", dest="n_steps", type=int, default=d.n_steps, metavar="N",
@@ -664,11 +688,12 @@ def main(args) -> int:
                "gradient_statistics": stats, "history": res.history, "config": to_dict(cfg)}
         atomic_write_json(out / "tuned.json", doc)
         _plot_history(out / "history.png", res)
+        _plot_tracking(out / "tracking.png", cfg, res, ff)
         g = res.gains
         print(f"tuned {cfg.controller}{'+FF' if ff else ''}: kp={g['kp_mps_per_n']:.4g} m/s/N, ki={g['ki_mps_per_ns']:.4g} m/s/Ns"
               + (f", ff_scale={g['ff_scale']:.3g}" if "ff_scale" in g else "")
               + f"; held-out cost {doc['heldout_cost']:.5g} N^2; {res.rollouts} rollouts in {res.wall_s:.1f} s")
         if args.benchmark:
             atomic_write_json(out / "benchmark.json", benchmark(cfg))
-    print(f"outputs in {out}/ (tuned.json, history.png, {'benchmark.json, ' if args.benchmark else ''}config.json, manifest.json)")
+    print(f"outputs in {out}/ (tuned.json, history.png, tracking.png, {'benchmark.json, ' if args.benchmark else ''}config.json, manifest.json)")
     return 0

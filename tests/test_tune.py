@@ -82,7 +82,7 @@ def test_cli_tune_writes_report(tmp_path, capsys):
     doc = json.loads((out / "tuned.json").read_text())
     assert set(doc["gains"]) == {"kp_mps_per_n", "ki_mps_per_ns"} and doc["rollouts"] == 9
     assert doc["gradient_statistics"]["tuned"]["n_seeds"] == 2
-    assert (out / "history.png").exists() and (out / "manifest.json").exists()
+    assert (out / "history.png").exists() and (out / "tracking.png").exists() and (out / "manifest.json").exists()
     assert "tuned PI" in capsys.readouterr().out
 
 
