@@ -1,0 +1,190 @@
+"""Interruption, resume and determinism of the commands that write folders.
+
+A `sweep` killed with SIGKILL and a `train` interrupted with SIGINT (each a real
+``softforce`` subprocess, signalled from here once its first chunk is on disk) resume
+when started again with the same arguments and end bitwise identical to an
+uninterrupted run, which also shows that two runs with the same seed and configuration
+give the same bytes on a CPU. A folder locked by another live process is refused by
+every command that writes one, with one clear line. (`reproduce` has its kill-resume
+test in test_cli.py.)
+
+The subprocesses pause briefly after saving each chunk, so the signal lands after a
+known amount of work and the test cannot race past the end of the run; the atomic
+writes make the moment of a kill irrelevant otherwise, and the damaged or half-written
+chunk files a kill during a write would leave without them are planted and must be
+recomputed.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from softforce.cli import main
+
+# Runs `softforce ARGS` in a fresh interpreter, pausing SAVER_PAUSE_S after every call of
+# softforce.<module>.<saver> (the function that writes one chunk atomically) and printing SAVED.
+_PAUSING = textwrap.dedent(
+    """
+    import importlib, sys, time
+    module, saver = sys.argv[1], sys.argv[2]
+    m = importlib.import_module(f"softforce.{module}")
+    real = getattr(m, saver)
+
+    def save_then_pause(*args, **kwargs):
+        real(*args, **kwargs)
+        print("SAVED", flush=True)
+        time.sleep(2.0)
+
+    setattr(m, saver, save_then_pause)
+    from softforce.cli import main
+    sys.exit(main(sys.argv[3:]))
+    """
+)
+
+
+def _interrupt_after_first_save(module, saver, args, sig):
+    """Start ``softforce ARGS`` in a subprocess, send `sig` once its first chunk is saved; (rc, stderr)."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen([sys.executable, "-u", "-c", _PAUSING, module, saver, *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stdout:
+            if line.strip() == "SAVED":
+                os.kill(proc.pid, sig)
+                break
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return proc.returncode, err
+
+
+def _manifest_ok(out, argv, seed):
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["command_line"] == ["softforce", *argv]
+    assert m["seed"] == seed and m["config"] and m["devices"]
+    assert m["versions"]["jax"] and m["versions"]["softforce"]
+    return m
+
+
+SWEEP = ["--kp", "1e-3,3e-3", "--ki", "1e-2,3e-2", "--references", "sinusoid/old,step/old", "--seeds", "1",
+         "--steps", "300", "--chunk-size", "2", "--seed", "4", "--no-progress", "--no-plots"]
+
+
+def test_sweep_killed_midway_resumes_to_identical_bytes(tmp_path, capsys):
+    killed, whole = tmp_path / "killed", tmp_path / "whole"
+    argv = ["sweep", "--out", str(killed), *SWEEP]
+    rc, _ = _interrupt_after_first_save("sweep", "_save_chunk", argv, signal.SIGKILL)
+    assert rc == -signal.SIGKILL
+    chunks = sorted(p.name for p in (killed / "chunks").iterdir())
+    assert chunks == ["chunk_00000.npz"] and not (killed / "results.csv").exists()
+    assert (killed / ".softforce.lock").exists()  # left by the killed run; its pid is gone
+    # What a kill during a non-atomic write would leave: a damaged chunk and a stray temporary file.
+    (killed / "chunks" / "chunk_00001.npz").write_bytes((killed / "chunks" / "chunk_00000.npz").read_bytes()[:100])
+    (killed / "chunks" / ".chunk_00002.npz.x.tmp").write_bytes(b"partial")
+
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "resuming: 1 of 4 chunks done earlier" in capsys.readouterr().out
+    assert main(["sweep", "--out", str(whole), *SWEEP]) == 0
+    for name in ("results.csv", "summary.json", "config.json"):
+        assert (killed / name).read_bytes() == (whole / name).read_bytes(), name
+    assert not (killed / ".softforce.lock").exists()
+    _manifest_ok(killed, argv, 4)
+
+
+def _train_setup(tmp_path):
+    from softforce.data import synthetic_log
+
+    log = tmp_path / "log.csv"
+    synthetic_log(n_trials=2, n_samples=400, seed=1).write(log)
+    cfg = tmp_path / "train.json"
+    cfg.write_text(json.dumps({"epochs": 6, "chunk_epochs": 2, "batch_size": 32, "hidden": [8, 8], "seed": 2}))
+    return log, cfg
+
+
+def test_train_interrupted_resumes_to_identical_model(tmp_path, capsys):
+    log, cfg = _train_setup(tmp_path)
+    common = ["--data", str(log), "--config", str(cfg), "--no-progress", "--no-plots"]
+    killed, whole = tmp_path / "killed", tmp_path / "whole"
+    argv = ["train", "--out", str(killed), *common]
+    rc, err = _interrupt_after_first_save("train", "_save_state", argv, signal.SIGINT)
+    assert rc == 130 and "interrupted; run it again with the same arguments to resume" in err
+    assert (killed / "train_state.npz").exists() and not (killed / "model").exists()
+    assert not (killed / ".softforce.lock").exists()  # released on the way out
+
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "resumed from epoch 2" in capsys.readouterr().out
+    assert main(["train", "--out", str(whole), *common]) == 0
+    with np.load(killed / "model" / "model.npz") as a, np.load(whole / "model" / "model.npz") as b:
+        assert a.files == b.files
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k])
+    for name in ("history.csv", "metrics.json"):
+        assert (killed / name).read_bytes() == (whole / name).read_bytes(), name
+    m = _manifest_ok(killed, argv, 2)
+    assert m["config"]["resumed_from_epoch"] == 2
+
+
+def test_training_stops_on_a_non_finite_loss_with_one_line(tmp_path, capsys):
+    log, cfg = _train_setup(tmp_path)
+    cfg.write_text(json.dumps({"epochs": 6, "chunk_epochs": 2, "batch_size": 32, "hidden": [8, 8],
+                               "learning_rate": 1e38}))
+    assert main(["train", "--out", str(tmp_path / "o"), "--data", str(log), "--config", str(cfg), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "training loss became non-finite at epoch 1" in err[0]
+    assert not (tmp_path / "o" / "model").exists() and not (tmp_path / "o" / "train_state.npz").exists()
+
+
+_HOLD = "import sys, time; from softforce._io import OutputLock; OutputLock(sys.argv[1]).__enter__(); print('HELD', flush=True); time.sleep(300)"
+
+
+def test_a_folder_in_use_is_refused_by_every_command(tmp_path, capsys):
+    from softforce._io import OutputLock
+
+    log, _ = _train_setup(tmp_path)
+    out = tmp_path / "busy"
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(out)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "HELD"
+        commands = {
+            "reproduce": ["--scale", "tiny"],
+            "sweep": SWEEP,
+            "train": ["--data", str(log), "--epochs", "1"],
+            "collect": ["--trials", "1", "--samples", "200"],
+            "tune": ["--iterations", "1"],
+            "identify": ["--data", str(log)],
+        }
+        for name, extra in commands.items():
+            capsys.readouterr()
+            t = time.time()
+            assert main([name, "--out", str(out), *extra]) == 1, name
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and f"is in use by another softforce run (pid {holder.pid})" in err[0], (name, err)
+            assert time.time() - t < 30, f"{name} did heavy work before taking the lock"
+        assert not (out / "manifest.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    with OutputLock(out):  # the holder is gone: its stale lock is taken over
+        assert (out / ".softforce.lock").read_text().strip() == str(os.getpid())
+    assert not (out / ".softforce.lock").exists()
+
+
+@pytest.mark.parametrize("bad", ["", "garbage\n"])
+def test_an_unreadable_lock_file_is_taken_over(tmp_path, bad):
+    from softforce._io import OutputLock
+
+    (tmp_path / ".softforce.lock").write_text(bad)
+    with OutputLock(tmp_path):
+        pass
+    assert not (tmp_path / ".softforce.lock").exists()
