@@ -36,7 +36,7 @@ from .errors import UsageError, check_range
 from .plants import make_plant
 from .rollout import rollout
 
-__all__ = ["CollectConfig", "collect", "write_collected", "add_arguments", "config_from_args", "main"]
+__all__ = ["CollectConfig", "collect", "write_collected", "plot_collected", "add_arguments", "config_from_args", "main"]
 
 FAMILIES = ("study_sinusoid", "study_step", "sinusoid", "multisine", "steps")
 
@@ -238,9 +238,16 @@ def config_from_args(args) -> CollectConfig:
 CONFIG_CLASS = CollectConfig
 
 
-def _plots(out: Path, logs: dict, csv_path: Path) -> None:
-    """``tracking.png`` (position reference vs measured, force) and ``hysteresis.png`` (force vs depth),
-    for the first trial of each reference family; the depth is the sidecar's preload plus z."""
+def plot_collected(out: Path, logs: dict, csv_path: Path) -> None:
+    """Write ``tracking.png`` (position reference vs measured, force) and ``hysteresis.png`` (force vs depth).
+
+    One curve per reference family, its first trial; the depth is the sidecar's preload plus z.
+
+    Args:
+      out: output folder.
+      logs: what `collect` returns.
+      csv_path: the ``logs.csv`` `write_collected` wrote (its sidecar gives the preload depth).
+    """
     import json
 
     from . import plots
@@ -266,7 +273,7 @@ def main(args) -> int:
     with OutputLock(out):
         logs = collect(cfg, progress=True)
         path = write_collected(out, logs, cfg)
-        _plots(out, logs, path)
+        plot_collected(out, logs, path)
         write_manifest(out, to_dict(cfg), seed=cfg.seed)
         atomic_write_json(out / "config.json", to_dict(cfg))
     lost = logs["contact_lost"].mean()

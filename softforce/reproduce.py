@@ -383,11 +383,12 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
 
     # 1. collect
     if stage("collect"):
-        from .collect import CollectConfig, collect, write_collected
+        from .collect import CollectConfig, collect, plot_collected, write_collected
 
         ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant)
         logs = collect(ccfg, progress=progress)
         path = write_collected(out / "data", logs, ccfg)
+        plot_collected(out / "data", logs, path)  # data/tracking.png, data/hysteresis.png
         finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
                            "contact_lost_fraction": float(logs["contact_lost"].mean())})
     data_path = out / stages.load("collect")["path"]

@@ -4,7 +4,7 @@ import numpy as np
 from PIL import Image
 
 from softforce import plots
-from softforce.collect import FAMILIES, _plots
+from softforce.collect import FAMILIES, plot_collected
 
 
 def _png(path):
@@ -34,7 +34,7 @@ def test_collect_writes_tracking_and_hysteresis(tmp_path):
     logs = {"t": np.broadcast_to(t, (n_trials, n)), "z_ref": z_ref, "z": 0.8 * z_ref, "fz": 1300.0 * 0.8 * z_ref,
             "family": np.arange(n_trials) % len(FAMILIES)}
     (tmp_path / "logs.csv.json").write_text(json.dumps({"preload_depth_m": 0.006}))
-    _plots(tmp_path, logs, tmp_path / "logs.csv")
+    plot_collected(tmp_path, logs, tmp_path / "logs.csv")
     for name in ("tracking.png", "hysteresis.png"):
         img = _png(tmp_path / name)
         assert img.shape[0] > 300 and img.std() > 10, name  # drawn, not blank
