@@ -51,6 +51,7 @@ class _Command:
     main: object
     config_class: type | None = None
     config_from_args: object = None
+    unavailable: bool = False
 
 
 def _cmd_info(args) -> int:
@@ -80,11 +81,25 @@ def _subcommands() -> list[_Command]:
         except ModuleNotFoundError as e:
             if e.name == f"softforce.{modname}":
                 continue
+            if e.name and not e.name.startswith("softforce"):  # an optional dependency: say so when it is run
+                cmds.append(_unavailable(name, help_, e.name))
+                continue
             raise
         if hasattr(mod, "add_arguments") and hasattr(mod, "main"):
             cmds.append(_Command(name, help_, mod.add_arguments, mod.main,
                                  getattr(mod, "CONFIG_CLASS", None), getattr(mod, "config_from_args", None)))
     return cmds
+
+
+def _unavailable(name: str, help_: str, package: str) -> _Command:
+    """A subcommand whose module needs a package that is not installed: it says which."""
+    def add(p):
+        p.add_argument("rest", nargs=argparse.REMAINDER, help="its options (shown once it can run)")
+
+    def main(args):
+        raise UsageError(f"softforce {name} needs the Python package {package!r}, which is not installed (pip install {package})")
+
+    return _Command(name, f"{help_} (needs {package})", add, main, unavailable=True)
 
 
 class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -126,6 +141,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for cmd in _subcommands():
+        if cmd.unavailable:  # takes any arguments (no option prefix), to say what is missing
+            p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help, prefix_chars="\0", add_help=False)
+            cmd.add(p)
+            p.set_defaults(_cmd=cmd, _parser=p)
+            continue
         p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help, formatter_class=_Formatter)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
         cmd.add(p)
@@ -274,7 +294,7 @@ def main(argv=None) -> int:
 
     set_command_line(["softforce", *argv])  # what the manifests record; cleared in `finally`
     try:
-        if name != "info":
+        if name != "info" and not args._cmd.unavailable:
             _merge_config(args, args._cmd, args._parser, _sub_argv(argv, name))
             if getattr(args, "print_config", False):
                 cls = args._cmd.config_class

@@ -406,15 +406,27 @@ def evaluate(cfg: TuneConfig, gains, keys, *, plant=None, ff=None) -> np.ndarray
     return costs if many else costs[0]
 
 
-def grid_search(cfg: TuneConfig, side: int = 32, n_seeds: int = 8, *, seed: int = 1, chunk: int = 1024, plant=None) -> dict:
+def grid_search(cfg: TuneConfig, side: int = 32, n_seeds: int = 8, *, seed: int = 1, chunk: int = 1024, plant=None,
+                progress: bool = False) -> dict:
     """The study's grid search at paper scale: a side x side log grid (P: side values) x n_seeds.
 
     Ranges: kp in `softforce.sweep.KP_RANGE`, ki in `softforce.sweep.KI_RANGE` (those of
     `softforce.reproduce`). The best candidate has the lowest mean cost over the seeds.
 
+    Args:
+      cfg: the `TuneConfig` (controller, reference, sensors, rollout length).
+      side: grid points per gain.
+      n_seeds: seeds each candidate is scored on.
+      seed: seed of those seeds.
+      chunk: rollouts per jitted call.
+      plant: the plant (default: the axis plant).
+      progress: show a tqdm bar over the chunks.
+
     Returns:
       ``{"kp_mps_per_n", "ki_mps_per_ns", "cost", "rollouts", "wall_s", "compile_s", "candidates"}``.
     """
+    from tqdm import tqdm
+
     kp = np.exp(np.linspace(*np.log(KP_RANGE), side))
     if cfg.controller == "PI":
         kp, ki = np.meshgrid(kp, np.exp(np.linspace(*np.log(KI_RANGE), side)), indexing="ij")
@@ -432,7 +444,7 @@ def grid_search(cfg: TuneConfig, side: int = 32, n_seeds: int = 8, *, seed: int 
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     costs = []
-    for i in range(0, len(kp_p), per):
+    for i in tqdm(range(0, len(kp_p), per), desc="grid", unit="chunk", disable=not progress):
         mse, status = fn(jnp.asarray(kp_p[i : i + per]), jnp.asarray(ki_p[i : i + per]), ones, keys)
         costs.append(_costs(mse, status))
     wall = time.perf_counter() - t0
@@ -503,13 +515,14 @@ def benchmark(
     budget_fraction: float = 0.1,
     plant=None,
     log=print,
+    progress: bool = False,
 ) -> dict:
     """Gradient tuning against the grid search at a tenth of its rollouts, on held-out seeds.
 
     The grid (`grid_search`) picks its best candidate on ``grid_seeds`` seeds; `tune` runs
     with ``cfg`` (its rollouts must be at most ``budget_fraction`` of the grid's); then both
     gains are evaluated on the same ``eval_seeds`` held-out seeds (exact sponge). Prints and
-    returns the numbers.
+    returns the numbers; ``progress`` shows tqdm bars over the grid's chunks and the tuning.
 
     Returns:
       ``{"grid": {...}, "tuned": {...}, "gradient_cost": {...}, "budget_ok", "tuned_beats_grid", "config"}``;
@@ -525,11 +538,11 @@ def benchmark(
             f"tuning counts {tune_rollouts} rollouts (iterations x batch x {ROLLOUTS_PER_GRADIENT}), more than "
             f"{budget_fraction:g} of the grid's {grid_rollouts}; lower --iterations or --batch"
         )
-    grid = grid_search(cfg, grid_side, grid_seeds, plant=plant)
+    grid = grid_search(cfg, grid_side, grid_seeds, plant=plant, progress=progress)
     log(f"grid: {grid['candidates']} candidates x {grid_seeds} seeds = {grid['rollouts']} rollouts in "
         f"{grid['wall_s']:.1f} s (+{grid['compile_s']:.1f} s compile); best kp={grid['kp_mps_per_n']:.3g}, "
         f"ki={grid['ki_mps_per_ns']:.3g}, cost {grid['cost']:.5g} N^2 on its own seeds")
-    res = tune(cfg, plant=plant)
+    res = tune(cfg, plant=plant, progress=progress)
     log(f"tune: {cfg.iterations} steps x {cfg.batch} rollouts = {res.rollouts} rollouts counted in {res.wall_s:.1f} s "
         f"(+{res.compile_s:.1f} s compile); kp={res.gains['kp_mps_per_n']:.3g}, ki={res.gains['ki_mps_per_ns']:.3g}")
     keys = jax.random.split(jax.random.key(10_000 + cfg.seed), eval_seeds)
@@ -694,6 +707,6 @@ def main(args) -> int:
               + (f", ff_scale={g['ff_scale']:.3g}" if "ff_scale" in g else "")
               + f"; held-out cost {doc['heldout_cost']:.5g} N^2; {res.rollouts} rollouts in {res.wall_s:.1f} s")
         if args.benchmark:
-            atomic_write_json(out / "benchmark.json", benchmark(cfg))
+            atomic_write_json(out / "benchmark.json", benchmark(cfg, progress=True))
     print(f"outputs in {out}/ (tuned.json, history.png, tracking.png, {'benchmark.json, ' if args.benchmark else ''}config.json, manifest.json)")
     return 0

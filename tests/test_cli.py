@@ -144,8 +144,8 @@ def test_every_option_has_help_with_default_and_units():
                 problems.append(f"{name} {opt}: help says nothing of the default ({a.help!r})")
             if PHYSICAL.search(opt.lstrip("-")) and not UNITS.search(a.help or ""):
                 problems.append(f"{name} {opt}: physical option without units ({a.help!r})")
-            if name != "info" and "--config" not in p._option_string_actions:
-                problems.append(f"{name}: no --config")
+        if name != "info" and "--config" not in p._option_string_actions:
+            problems.append(f"{name}: no --config")
     assert not problems, "\n".join(problems)
 
 
@@ -270,3 +270,19 @@ def test_collect_writes_its_config_and_says_where(tmp_path, capsys):
     assert cfg["n_trials"] == 2 and cfg["seed"] == 5
     again = _print_config(capsys, "collect", "--config", str(out / "config.json"))
     assert {k: again[k] for k in cfg} == cfg
+
+
+def test_subcommand_missing_an_optional_package_says_which(monkeypatch, capsys):
+    import importlib
+
+    real = importlib.import_module
+
+    def fake(name, *a, **k):
+        if name == "softforce.sweep":
+            raise ModuleNotFoundError("No module named 'imageio'", name="imageio")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(importlib, "import_module", fake)
+    assert cli.main(["sweep", "--out", "x"]) == 2
+    assert "softforce sweep needs the Python package 'imageio'" in capsys.readouterr().err
+    assert cli.main(["info"]) == 0  # the other subcommands are unaffected
