@@ -217,6 +217,9 @@ def run_train(
                 state, history = loaded
                 resumed_from = int(state.epoch)
                 check_history(state)
+        manifest = {"train": to_dict(config), "data": [str(p) for p in data_paths], "sample_rate_hz": ds.sample_rate_hz,
+                    "resumed_from_epoch": resumed_from}
+        _io.write_manifest(out_dir, manifest, seed=config.seed)  # now: an interrupted run's folder says how it was made
 
         from tqdm.auto import tqdm
 
@@ -250,12 +253,7 @@ def run_train(
         _io.atomic_write_json(out_dir / "metrics.json", metrics)
         if plots:
             _plots(out_dir, model, ds, history)
-        _io.write_manifest(
-            out_dir,
-            {"train": to_dict(config), "data": [str(p) for p in data_paths], "sample_rate_hz": ds.sample_rate_hz,
-             "resumed_from_epoch": resumed_from},
-            seed=config.seed,
-        )
+        _io.write_manifest(out_dir, manifest, seed=config.seed)
         _io.atomic_write_json(out_dir / "config.json", to_dict(config))
     return {
         "out_dir": str(out_dir),

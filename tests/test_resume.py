@@ -119,6 +119,7 @@ def test_train_interrupted_resumes_to_identical_model(tmp_path, capsys):
     rc, err = _interrupt_after_first_save("train", "_save_state", argv, signal.SIGINT)
     assert rc == 130 and "interrupted; run it again with the same arguments to resume" in err
     assert (killed / "train_state.npz").exists() and not (killed / "model").exists()
+    assert json.loads((killed / "manifest.json").read_text())["command_line"] == ["softforce", *argv]
     assert not (killed / ".softforce.lock").exists()  # released on the way out
 
     capsys.readouterr()
