@@ -138,6 +138,7 @@ nav:
           - Population actor-critic: api/population.md
           - Robustness: api/robustness.md
           - Rendering: api/render.md
+          - Plots: api/plots.md
       - Infrastructure:
           - Command line: api/cli.md
           - Configuration: api/config.md

@@ -73,7 +73,8 @@ def hysteresis(path, loops, *, title: str = "", xlabel: str = DEPTH_LABEL, ylabe
       path: the PNG to write.
       loops: `Loop` objects (measured loops solid, predictions dashed).
       title: figure title.
-      xlabel, ylabel: axis labels, with units.
+      xlabel: x-axis label, with its unit.
+      ylabel: y-axis label, with its unit.
     """
     fig, ax = _figure(1, 1, (6.4, 4.8))
     ax = ax[0, 0]

@@ -119,7 +119,8 @@ class RenderConfig:
       reference: force reference, ``shape/which`` as in `softforce.sweep.REFERENCES`.
       seconds: clip length (s of simulated time, played in real time), in (0, 600].
       fps: frames per second of the clip, in (0, 125] (125 Hz is the sample rate).
-      width, height: frame size (pixels, even): the 3-D view on the left, the trace on the right.
+      width: frame width (pixels, even): the 3-D view on the left, the trace on the right.
+      height: frame height (pixels, even).
       plant: ``"mjx"`` (the UR10 in MJX) or ``"axis"`` (the one-axis plant, seconds to compile).
       seed: seed of the sensor noise.
       from_run: folder of a finished ``softforce reproduce`` run whose tuned gains (and, for
@@ -676,7 +677,8 @@ class ClipRenderer:
 
     Args:
       trace: the `RenderTrace`.
-      width, height: frame size (pixels, even).
+      width: frame width (pixels, even).
+      height: frame height (pixels, even).
       backend: OpenGL backend (`gl_backend`); None: ``MUJOCO_GL`` or the first that works.
 
     Examples: ``with ClipRenderer(trace, 640, 320) as r: rgb = r.frame(0)`` (uint8, (320, 640, 3)).
@@ -812,7 +814,8 @@ def render_trace(trace: RenderTrace, out, *, fps: float = 25.0, width: int = 960
       trace: the `RenderTrace`.
       out: output path ending in ``.gif`` or ``.mp4``.
       fps: frames per second (real-time playback), in (0, 125].
-      width, height: frame size (pixels, even).
+      width: frame width (pixels, even).
+      height: frame height (pixels, even).
       backend: OpenGL backend (`gl_backend`).
       progress: show a tqdm bar over the frames.
 
