@@ -794,6 +794,9 @@ def load_model(directory: str | os.PathLike, *, hidden: tuple[int, ...] | None =
         if name not in arrays or arrays[name].shape != shape:
             raise UsageError(f"model checkpoint {directory} is corrupt: {name} missing or not of shape {shape}")
     everything = kernels + biases + [arrays[k] for k in shapes]
+    bad = next((a.dtype for a in everything if not np.issubdtype(a.dtype, np.floating)), None)
+    if bad is not None:
+        raise UsageError(f"model checkpoint {directory} is corrupt: parameters of dtype {bad} (allowed: floating point)")
     if not all(np.all(np.isfinite(a)) for a in everything):
         raise UsageError(f"model checkpoint {directory} is corrupt: non-finite parameters")
     if np.any(arrays["x_scale"] <= 0) or arrays["y_scale"] <= 0:

@@ -452,7 +452,7 @@ def damaged_checkpoints(draw, good):
         arrays = {k: z[k] for k in z.files}
     for kind in draw(st.lists(st.sampled_from([
         "missing", "truncate", "random", "flip", "version", "arch", "drop_key", "wrong_shape", "nan", "extra_layer",
-        "no_checksum", "scale_zero", "not_object",
+        "no_checksum", "scale_zero", "not_object", "dtype",
     ]), min_size=1, max_size=2)):
         name = draw(st.sampled_from(sorted(files)))
         if kind == "missing":
@@ -480,9 +480,12 @@ def damaged_checkpoints(draw, good):
             else:
                 doc = draw(st.sampled_from([[], "x", 1, None]))
             files["model.json"] = json.dumps(doc).encode()
-        elif kind in ("wrong_shape", "nan", "extra_layer", "scale_zero"):
+        elif kind in ("wrong_shape", "nan", "extra_layer", "scale_zero", "dtype"):
             arrays = dict(arrays)
-            if kind == "wrong_shape":
+            if kind == "dtype":
+                k = draw(st.sampled_from(sorted(arrays)))
+                arrays[k] = np.zeros(arrays[k].shape, draw(st.sampled_from(["U1", "S2", "bool", "int64", "complex64", "float16", "M8[s]"])))
+            elif kind == "wrong_shape":
                 k = draw(st.sampled_from(sorted(arrays)))
                 arrays[k] = np.zeros(draw(st.sampled_from([(), (1,), (3, 3), (4, 4, 1)])), arrays[k].dtype)
             elif kind == "nan":
