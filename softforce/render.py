@@ -24,9 +24,10 @@ start cannot be undone inside a process); none working is a `SoftforceError` tha
 to install (`INSTALL_HINT`).
 
 Outputs of ``--out FILE``: ``FILE`` (``.gif`` through Pillow; ``.mp4`` through imageio-ffmpeg,
-``pip install "softforce[render]"``), ``FILE.json`` (manifest: the `RenderConfig`, the clip's
-frames, size, backend and timings, versions) and ``FILE.npz`` (the `RenderTrace`; render it
-again with ``--trace FILE.npz``). Every file is written atomically.
+``pip install "softforce[render]"``), ``FILE.json`` (the manifest: ``config``, the `RenderConfig`;
+``clip``, what was made: gains used and their source, rollout status, frames, size, backend,
+timings; versions and command line) and ``FILE.npz`` (the `RenderTrace`; render it again with
+``--trace FILE.npz``). Every file is written atomically.
 
 Examples:
   >>> cfg = RenderConfig(seconds=2.0, fps=25.0)
@@ -52,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from . import trajectories as tr
-from ._io import atomic_savefig, atomic_write_bytes, write_manifest
+from ._io import atomic_savefig, atomic_write_bytes, atomic_write_json, write_manifest
 from .errors import SoftforceError, UsageError, check_range
 
 __all__ = [
@@ -73,6 +74,7 @@ __all__ = [
     "render_trace",
     "render",
     "add_arguments",
+    "config_from_args",
     "main",
 ]
 
@@ -140,8 +142,10 @@ class RenderConfig:
     from_run: str | None = None
 
     def __post_init__(self):
+        from .config import check_fields
         from .sweep import parse_reference
 
+        check_fields(self)
         if self.controller not in CONTROLLERS:
             raise UsageError(f"controller must be one of {', '.join(CONTROLLERS)} (got {self.controller!r})")
         if self.plant not in PLANTS:
@@ -886,7 +890,9 @@ def render(out, cfg: RenderConfig = RenderConfig(), *, trace=None, backend: str 
     from .config import to_dict
 
     clip = info | res | {"samples": trace.n_samples, "title": trace.title}
-    write_manifest(out.parent, {"render": to_dict(cfg), "clip": clip}, seed=cfg.seed, name=out.name + ".json")
+    manifest = out.with_name(out.name + ".json")
+    write_manifest(out.parent, to_dict(cfg), seed=cfg.seed, name=manifest.name)
+    atomic_write_json(manifest, json.loads(manifest.read_text()) | {"clip": clip})  # what this run made
     log(f"render: wrote {out} ({res['frames']} frames, {res['width']}x{res['height']}, {res['bytes'] / 1e6:.1f} MB, "
         f"{res['s_per_frame'] * 1e3:.0f} ms/frame with {res['backend']})")
     return clip
@@ -937,10 +943,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+CONFIG_CLASS = RenderConfig
+
+
+def config_from_args(args) -> RenderConfig:
+    """The `RenderConfig` of parsed arguments (`softforce.config.from_args`); ``--gains`` sets kp and ki."""
+    from .config import from_args
+
+    cfg = from_args(RenderConfig, args)
+    if getattr(args, "gains", None) is not None:
+        kp, ki = _parse_gains(args.gains, cfg.controller)
+        cfg = dataclasses.replace(cfg, kp_mps_per_n=kp, ki_mps_per_ns=ki)
+    return cfg
+
+
 def main(args) -> int:
-    kp, ki = _parse_gains(args.gains, args.controller)
-    cfg = RenderConfig(controller=args.controller, kp_mps_per_n=kp, ki_mps_per_ns=ki, reference=args.reference,
-                       seconds=args.seconds, fps=args.fps, width=args.width, height=args.height, plant=args.plant,
-                       seed=args.seed, from_run=args.from_run)
+    cfg = config_from_args(args)
     render(args.out, cfg, trace=args.trace, backend=args.backend, progress=not args.no_progress)
     return 0

@@ -91,8 +91,8 @@ def test_cli_renders_a_simulated_clip_and_its_trace(backend, tmp_path, capsys):
             "--height", "120", "--gains", "3e-3,3e-2", "--no-progress", "--backend", backend]
     assert main(args) == 0
     man = json.loads((tmp_path / "c" / "clip.gif.json").read_text())
-    assert man["config"]["render"]["plant"] == "axis" and man["config"]["clip"]["frames"] == 4
-    assert man["config"]["clip"]["kp_mps_per_n"] == 3e-3 and man["config"]["clip"]["status"] == 0
+    assert man["config"]["plant"] == "axis" and man["config"]["kp_mps_per_n"] == 3e-3 and man["seed"] == 0
+    assert man["clip"]["frames"] == 4 and man["clip"]["kp_mps_per_n"] == 3e-3 and man["clip"]["status"] == 0
     trace = render.load_trace(tmp_path / "c" / "clip.gif.npz")
     assert trace.n_samples == 50 and "PI" in trace.title
     np.testing.assert_allclose(trace.force_ref_n[:3], 0.0, atol=0.2)  # the reference starts at 0
@@ -102,7 +102,7 @@ def test_cli_renders_a_simulated_clip_and_its_trace(backend, tmp_path, capsys):
     again = tmp_path / "c" / "again.gif"
     assert main(["render", "--out", str(again), "--trace", str(tmp_path / "deeper.npz"), "--fps", "25",
                  "--width", "240", "--height", "120", "--no-progress", "--backend", backend]) == 0
-    clip = json.loads((tmp_path / "c" / "again.gif.json").read_text())["config"]["clip"]
+    clip = json.loads((tmp_path / "c" / "again.gif.json").read_text())["clip"]
     assert clip["source"].startswith("trace") and clip["frames"] == 10 and clip["backend"] == backend
     with Image.open(again) as im:
         assert im.n_frames == 10 and im.size == (240, 120) and im.info["duration"] == 40
@@ -201,3 +201,12 @@ def test_frame_samples_play_in_real_time():
     assert len(idx) == 250 and np.all(np.diff(idx) == 5)
     idx = render.frame_samples(1250, 30.0)  # 4.17 samples a frame: nearest samples, real-time
     np.testing.assert_allclose(idx * 0.008, np.arange(len(idx)) / 30.0, atol=0.004)
+
+
+def test_config_file_sets_gains_and_print_config(tmp_path, capsys):
+    (tmp_path / "r.toml").write_text('kp_mps_per_n = 0.002\nki_mps_per_ns = 0.01\nplant = "axis"\n')
+    assert main(["render", "--config", str(tmp_path / "r.toml"), "--out", "x.gif", "--print-config"]) == 0
+    out = capsys.readouterr().out
+    assert "kp_mps_per_n = 0.002" in out and 'plant = "axis"' in out
+    assert main(["render", "--config", str(tmp_path / "r.toml"), "--out", "x.gif", "--gains", "1e-3,2e-3", "--print-config"]) == 0
+    assert "kp_mps_per_n = 0.001" in capsys.readouterr().out  # the flag wins
