@@ -270,8 +270,8 @@ def _read_sidecar(path: Path, err: _LogError) -> dict:
         raise UsageError(f"cannot read sidecar {side}: {getattr(e, 'strerror', None) or e}") from None
     try:
         meta = json.loads(text)
-    except ValueError as e:
-        raise UsageError(f"sidecar {side} is not valid JSON ({e}); fix it or remove it") from None
+    except (ValueError, RecursionError) as e:
+        raise UsageError(f"sidecar {side} is not valid JSON ({str(e) or 'nested too deeply'}); fix it or remove it") from None
     if not isinstance(meta, dict):
         raise UsageError(f"sidecar {side} must hold a JSON object (got {type(meta).__name__})")
     return meta

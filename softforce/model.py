@@ -728,7 +728,7 @@ def load_model(directory: str | os.PathLike, *, hidden: tuple[int, ...] | None =
         raise UsageError(f"{directory} is not a softforce model checkpoint: {_JSON} is missing")
     try:
         doc = json.loads(jpath.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as e:
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
         raise UsageError(f"model checkpoint {jpath} is corrupt (not readable JSON: {e})") from None
     if not isinstance(doc, dict):
         raise UsageError(f"model checkpoint {jpath} is corrupt (not a JSON object)")

@@ -355,7 +355,10 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
     if cfg_path.exists():
-        old = json.loads(cfg_path.read_text())
+        try:
+            old = json.loads(cfg_path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+            raise UsageError(f"{cfg_path} is unreadable or corrupt; remove it to start afresh, or use another --out") from None
         if old != to_dict(cfg):
             raise UsageError(
                 f"{out} holds a run with another configuration ({cfg_path}); use another --out or the same options"

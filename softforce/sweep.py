@@ -361,8 +361,8 @@ def _check_out_dir(out: Path, cfg: SweepConfig, write: bool) -> None:
     path = out / "config.json"
     if path.exists():
         try:
-            old = json.loads(path.read_text())
-        except ValueError:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError, RecursionError):
             old = None
         if old != to_dict(cfg):
             raise UsageError(

@@ -114,7 +114,7 @@ def _load_state(path: Path, template, fingerprint: str):
                         return None
                     new.append(jnp.asarray(a))
             history = {k: list(z[f"history_{k}"]) for k in HISTORY_KEYS}
-    except (OSError, ValueError, KeyError, EOFError, TypeError, AttributeError, zipfile.BadZipFile):
+    except (OSError, ValueError, KeyError, EOFError, TypeError, AttributeError, RecursionError, zipfile.BadZipFile):
         return None  # truncated, not an .npz, or not a state this version wrote: start afresh
     state = jax.tree.unflatten(treedef, new)
     if any(len(v) != int(state.epoch) for v in history.values()):

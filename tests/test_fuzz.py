@@ -127,6 +127,7 @@ def bad_logs(draw):
                 "{}", "{bad", "null", "[]", '"x"', '{"sample_rate_hz": 100}', '{"sample_rate_hz": -1}',
                 '{"sample_rate_hz": "125"}', '{"sample_rate_hz": NaN}', '{"sample_rate_hz": 1e999}',
                 '{"sample_rate_hz": true}', '{"sample_rate_hz": 125}', "\x00", '{"sample_rate_hz": 0.0001}',
+                '{"a": ' + "[" * 100_000 + "]" * 100_000 + "}",
             ]))
         elif kind == "huge" and rows:
             j = draw(st.integers(0, len(header) - 1))
@@ -335,6 +336,15 @@ def _dump(data: dict, fmt: str) -> str | None:
         return None
 
 
+@pytest.mark.parametrize("fmt", ["json", "toml", "yaml"])
+def test_deeply_nested_config_files_are_refused(tmp_path, fmt):
+    deep = "[" * 100_000 + "]" * 100_000
+    path = tmp_path / f"c.{fmt}"
+    path.write_text({"json": '{"a": ' + deep + "}", "toml": "a = " + deep, "yaml": "a: " + deep}[fmt])
+    with pytest.raises(UsageError, match=f"is not valid {fmt.upper()}"):
+        load_config(TrainConfig, path)
+
+
 def _check_valid_config(cfg, cls):
     """What a config that exists promises: its declared types, a JSON round trip, hashable."""
     assert type(cfg) is cls
@@ -452,7 +462,7 @@ def damaged_checkpoints(draw, good):
         arrays = {k: z[k] for k in z.files}
     for kind in draw(st.lists(st.sampled_from([
         "missing", "truncate", "random", "flip", "version", "arch", "drop_key", "wrong_shape", "nan", "extra_layer",
-        "no_checksum", "scale_zero", "not_object", "dtype",
+        "no_checksum", "scale_zero", "not_object", "dtype", "deep",
     ]), min_size=1, max_size=2)):
         name = draw(st.sampled_from(sorted(files)))
         if kind == "missing":
@@ -466,6 +476,8 @@ def damaged_checkpoints(draw, good):
             i = draw(st.integers(0, len(b) - 1))
             b[i] ^= 1 << draw(st.integers(0, 7))
             files[name] = bytes(b)
+        elif kind == "deep":
+            files["model.json"] = ("[" * 100_000 + "]" * 100_000).encode()
         elif kind in ("version", "arch", "drop_key", "not_object", "no_checksum") and isinstance(doc, dict):
             doc = json.loads(json.dumps(doc))
             if kind == "version":
@@ -561,7 +573,7 @@ def test_train_resume_ignores_damaged_states(train_state, data):
     else:
         if kind == "meta":
             arrays["meta"] = np.array(data.draw(st.sampled_from([
-                "{", "[]", "1", json.dumps({"format": 2, "fingerprint": "fp", "n_leaves": 0}),
+                "{", "[]", "1", "[" * 100_000 + "]" * 100_000, json.dumps({"format": 2, "fingerprint": "fp", "n_leaves": 0}),
                 json.dumps({"format": 1, "fingerprint": "fp", "n_leaves": -1}), json.dumps({"format": 1, "fingerprint": "other"}),
             ])))
         elif kind == "leaf":
