@@ -469,6 +469,13 @@ def _activate(gl_context, backend: str) -> None:
     except Exception as e:  # noqa: BLE001 - PyOpenGL raises many kinds
         raise SoftforceError(f"OpenGL backend {backend} does not load ({type(e).__name__}: {e}); {INSTALL_HINT}") from e
     gl_context.GLContext = mod.GLContext  # what mujoco.Renderer instantiates
+    import mujoco
+
+    try:  # start it now: a missing library shows here, not after a long simulation
+        m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='0.1'/></worldbody></mujoco>")
+        mujoco.Renderer(m, 16, 16).close()
+    except Exception as e:  # noqa: BLE001 - OpenGL failures come as many exception types
+        raise SoftforceError(f"OpenGL backend {backend} cannot render ({type(e).__name__}: {e}); {INSTALL_HINT}") from e
     gl_context._softforce_backend = backend
 
 

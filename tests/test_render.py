@@ -210,3 +210,21 @@ def test_config_file_sets_gains_and_print_config(tmp_path, capsys):
     assert "kp_mps_per_n = 0.002" in out and 'plant = "axis"' in out
     assert main(["render", "--config", str(tmp_path / "r.toml"), "--out", "x.gif", "--gains", "1e-3,2e-3", "--print-config"]) == 0
     assert "kp_mps_per_n = 0.001" in capsys.readouterr().out  # the flag wins
+
+
+def test_a_backend_that_cannot_render_fails_before_simulating(monkeypatch):
+    import mujoco
+    from mujoco.rendering.classic import gl_context
+
+    def broken(*a, **k):
+        raise RuntimeError("libOSMesa.so.8: cannot open shared object file")
+
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    monkeypatch.setenv("PYOPENGL_PLATFORM", "osmesa")
+    monkeypatch.setattr(gl_context, "GLContext", gl_context.GLContext, raising=False)
+    monkeypatch.setattr(gl_context, "_MUJOCO_GL", "", raising=False)
+    monkeypatch.setattr(gl_context, "_softforce_backend", None, raising=False)
+    monkeypatch.setattr(mujoco, "Renderer", broken)
+    with pytest.raises(SoftforceError, match=r"OpenGL backend osmesa .*apt-get install -y libosmesa6"):
+        render.gl_backend("osmesa")
+    assert gl_context._softforce_backend is None  # not recorded as working
