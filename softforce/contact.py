@@ -53,6 +53,7 @@ __all__ = [
     "HystereticSponge",
     "Indentation",
     "default_sponge",
+    "scaled_sponge",
     "simulate_indentation",
     "validate_law",
 ]
@@ -207,6 +208,25 @@ def default_sponge(smooth: bool = False) -> HystereticSponge:
       1300.0
     """
     return HystereticSponge(smooth_width_m=2e-4 if smooth else 0.0)
+
+
+def scaled_sponge(law: HystereticSponge, stiffness_scale=1.0, recovery_scale=1.0) -> HystereticSponge:
+    """A hysteretic sponge with every stiffness times `stiffness_scale` and every branch time constant times `recovery_scale`.
+
+    ``k_eq`` and the branch stiffnesses scale together (the force per depth, fast or slow, scales by
+    `stiffness_scale`); the branch relaxation times ``tau_i`` scale by `recovery_scale` (> 1: the
+    sponge recovers more slowly). Both may be traced (vmap them for a distribution of sponges).
+
+    Examples:
+      >>> s = scaled_sponge(default_sponge(), 1.5, 2.0)
+      >>> float(s.k_eq_n_per_m), float(s.tau_branch_s[1])
+      (1950.0, 2.0)
+    """
+    return law.replace(
+        k_eq_n_per_m=law.k_eq_n_per_m * stiffness_scale,
+        k_branch_n_per_m=law.k_branch_n_per_m * stiffness_scale,
+        tau_branch_s=law.tau_branch_s * recovery_scale,
+    )
 
 
 @struct.dataclass
