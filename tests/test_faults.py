@@ -179,7 +179,7 @@ def test_every_fault_is_survived_and_flagged(axis_run):
 
 @pytest.fixture(scope="module")
 def mjx_run():
-    """The same cells on the MJX plant (float32), PI, 250 samples, one compilation (about 30 s of CPU)."""
+    """The same cells on the MJX plant (float32), PI, 250 samples, one compilation (about 25 s on 2 cores)."""
     from softforce.plants.mjx import MJXPlant, fast_jit
 
     n, at, loss, nan_at = 250, 100, 40, 80
@@ -188,7 +188,6 @@ def mjx_run():
     return outs, (n, at, loss, nan_at)
 
 
-@pytest.mark.slow
 def test_mjx_plant_survives_and_flags_every_fault(mjx_run):
     (out, again), (n, at, loss, nan_at) = mjx_run
     assert out.trace.force_n.shape == (NAN_CELL + 1, n)
