@@ -78,7 +78,7 @@ import numpy as np
 from . import metrics as metrics_lib
 from . import trajectories as tr
 from ._io import OutputLock, atomic_savefig, atomic_write_bytes, atomic_write_json, atomic_write_text, write_manifest
-from .config import to_dict
+from .config import check_fields, to_dict
 from .contact import HystereticSponge, scaled_sponge
 from .control import (
     ActorCriticController,
@@ -216,6 +216,7 @@ class RobustnessConfig:
     seed: int = 0
 
     def __post_init__(self):
+        check_fields(self)
         if self.controllers is not None:
             if len(self.controllers) == 0:
                 raise UsageError(f"RobustnessConfig.controllers needs at least one of {', '.join(CONTROLLERS)}")
