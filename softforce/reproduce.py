@@ -248,8 +248,12 @@ def _first_seed(trace, keep_trace):
 
 
 @functools.lru_cache(maxsize=None)
-def _fixed_cases_fn(plant, keep_trace: bool):
-    """Fixed-gain rollouts of cases (C,) that each have their own gains, feedforward weight and reference."""
+def _fixed_cases_fn(plant, keep_trace: bool, shared: bool = False):
+    """Fixed-gain rollouts of cases (C,) that each have their own gains, feedforward weight and reference.
+
+    With `shared`, the feedforward weight and the reference are one for all cases (a search): on
+    a GPU a search over a shared reference runs several times faster than over per-case copies.
+    """
     ctrl = FeedforwardPIController()
     pp = plant.default_params()
     onsets = tr.study_step_onsets()
@@ -260,7 +264,8 @@ def _fixed_cases_fn(plant, keep_trace: bool):
         return out.trace, _rollout_scores(out.trace, out.status, onsets)
 
     def cases(kp, ki, ffw, refs, ff, keys):
-        f = jax.vmap(jax.vmap(one, in_axes=(None,) * 5 + (0,)), in_axes=(0, 0, 0, 0, None, None))
+        outer = (0, 0, None, None, None, None) if shared else (0, 0, 0, 0, None, None)
+        f = jax.vmap(jax.vmap(one, in_axes=(None,) * 5 + (0,)), in_axes=outer)
         trace, scores = f(kp, ki, ffw, refs, ff, keys)
         return scores, _first_seed(trace, keep_trace)
 
@@ -268,8 +273,11 @@ def _fixed_cases_fn(plant, keep_trace: bool):
 
 
 @functools.lru_cache(maxsize=None)
-def _ac_cases_fn(plant, n_train: int, keep_trace: bool):
-    """Actor-critic cases (C,), each with its hyperparameters, training and evaluation references."""
+def _ac_cases_fn(plant, n_train: int, keep_trace: bool, shared: bool = False):
+    """Actor-critic cases (C,), each with its hyperparameters, training and evaluation references.
+
+    With `shared`, the training and evaluation references are one for all cases (a search).
+    """
     ctrl = ActorCriticController()
     pp = plant.default_params()
     onsets = tr.study_step_onsets()
@@ -281,7 +289,8 @@ def _ac_cases_fn(plant, n_train: int, keep_trace: bool):
         return last, _rollout_scores(last, jnp.bitwise_or.reduce(out.status), onsets)
 
     def cases(c, train_refs, eval_refs, keys):
-        trace, scores = jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0)), in_axes=(0, 0, 0, None))(c, train_refs, eval_refs, keys)
+        outer = (0, None, None, None) if shared else (0, 0, 0, None)
+        trace, scores = jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0)), in_axes=outer)(c, train_refs, eval_refs, keys)
         return scores, _first_seed(trace, keep_trace)
 
     return _jit(cases)
@@ -292,7 +301,7 @@ def _stack_refs(refs):
 
 
 def _fixed_case_arrays(jobs):
-    """jobs: [(controller name, kp array, ki array, reference)] -> concatenated case arrays."""
+    """jobs: [(controller name, kp array, ki array, reference or None)] -> concatenated case arrays."""
     kp, ki, ffw, refs = [], [], [], []
     for name, kp_, ki_, ref in jobs:
         kp_ = np.asarray(kp_, float)
@@ -300,23 +309,14 @@ def _fixed_case_arrays(jobs):
         ki.append(np.zeros_like(kp_) if name in ("P", "P+FF") else np.asarray(ki_, float))
         ffw.append(np.full(kp_.shape, 1.0 if name in ("P+FF", "PI+FF") else 0.0))
         refs += [ref] * len(kp_)
-    return jnp.asarray(np.concatenate(kp)), jnp.asarray(np.concatenate(ki)), jnp.asarray(np.concatenate(ffw)), _stack_refs(refs)
+    refs = None if refs[0] is None else _stack_refs(refs)
+    return jnp.asarray(np.concatenate(kp)), jnp.asarray(np.concatenate(ki)), jnp.asarray(np.concatenate(ffw)), refs
 
 
 def _host_scores(scores, shape, lo, hi):
     """Rows lo:hi of device scores as numpy; the step metrics only for steps."""
     keep = ("mse", "contact_losses", "failed") + (("transition_samples", "transition_mean", "steady_state_mse") if shape == "step" else ())
     return {k: np.asarray(scores[k])[lo:hi] for k in keep}
-
-
-def _split(jobs):
-    """Row ranges (lo, hi) of each job in the concatenated case arrays."""
-    out, lo = [], 0
-    for job in jobs:
-        n = len(np.asarray(job[1]))
-        out.append((lo, lo + n))
-        lo += n
-    return out
 
 
 def _cost(scores):
@@ -351,6 +351,8 @@ def _load_ff(model_dir: Path):
 
 def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True, log=print) -> dict:
     """Run the study end to end into `out_dir`; returns the results dict (also `results.json`)."""
+    from tqdm import tqdm
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
@@ -413,38 +415,31 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     k_tune, k_eval = jax.random.split(key)
     tune_keys = jax.random.split(k_tune, cfg.tune_seeds)
 
-    # 3. tune the fixed-gain controllers: every controller x shape search in one batched call
+    # 3. tune the fixed-gain controllers: one batched call per controller and shape (a shared reference)
     if stage("tune"):
-        combos = [(n, sh) for n in ("P", "PI", "P+FF", "PI+FF") for sh in SHAPES]
-        cands = {c: gain_candidates(c[0], cfg.n_candidates) for c in combos}
-        jobs = [(n, cands[(n, sh)]["kp"], cands[(n, sh)]["ki"], _reference(sh, "old")) for n, sh in combos]
-        if progress:
-            log(f"[tune] {len(combos)} searches x {cfg.n_candidates} candidates x {cfg.tune_seeds} seeds in one call")
-        scores, _ = _fixed_cases_fn(tune_plant, False)(*_fixed_case_arrays(jobs), ff, tune_keys)
         best = {}
-        for (name, shape), (lo, hi) in zip(combos, _split(jobs)):
-            c = cands[(name, shape)]
-            cost = _cost(_host_scores(scores, shape, lo, hi))
+        jobs = [(n, sh) for n in ("P", "PI", "P+FF", "PI+FF") for sh in SHAPES]
+        for name, shape in (tqdm(jobs, desc="tune", unit="search") if progress else jobs):
+            c = gain_candidates(name, cfg.n_candidates)
+            kp, ki, ffw, _ = _fixed_case_arrays([(name, c["kp"], c["ki"], None)])
+            scores, _ = _fixed_cases_fn(tune_plant, False, True)(kp, ki, ffw[0], _reference(shape, "old"), ff, tune_keys)
+            cost = _cost(_host_scores(scores, shape, 0, len(c["kp"])))
             i = int(np.argmin(cost))
             best[f"{name}/{shape}"] = {"kp_mps_per_n": float(c["kp"][i]), "ki_mps_per_ns": float(c["ki"][i]),
                                        "cost": float(cost[i]), "candidates": int(len(cost))}
         finish("tune", best)
     gains = stages.load("tune")
 
-    # 4. tune the actor-critic: both shapes in one batched call
+    # 4. tune the actor-critic: one batched call per shape
     if stage("tune_ac"):
-        cands = {sh: ac_candidates(cfg.n_candidates, cfg.seed + (0 if sh == "sinusoid" else 1)) for sh in SHAPES}
-        c_all = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *[_ac_candidate_arrays(sh, cands[sh]) for sh in SHAPES])
-        refs = _stack_refs([_reference(sh, "old") for sh in SHAPES for _ in range(cfg.n_candidates)])
-        if progress:
-            log(f"[tune_ac] {len(SHAPES)} searches x {cfg.n_candidates} candidates x {cfg.tune_seeds} seeds in one call")
-        scores, _ = _ac_cases_fn(tune_plant, cfg.ac_train_trials, False)(c_all, refs, refs, tune_keys)
         best = {}
-        for j, shape in enumerate(SHAPES):
-            lo, hi = j * cfg.n_candidates, (j + 1) * cfg.n_candidates
-            cost = _cost(_host_scores(scores, shape, lo, hi))
+        for shape in (tqdm(SHAPES, desc="tune AC", unit="search") if progress else SHAPES):
+            c = ac_candidates(cfg.n_candidates, cfg.seed + (0 if shape == "sinusoid" else 1))
+            ref = _reference(shape, "old")
+            scores, _ = _ac_cases_fn(tune_plant, cfg.ac_train_trials, False, True)(_ac_candidate_arrays(shape, c), ref, ref, tune_keys)
+            cost = _cost(_host_scores(scores, shape, 0, cfg.n_candidates))
             i = int(np.argmin(cost))
-            best[shape] = {k: float(v[i]) for k, v in cands[shape].items()} | {"cost": float(cost[i]), "candidates": int(len(cost))}
+            best[shape] = {k: float(v[i]) for k, v in c.items()} | {"cost": float(cost[i]), "candidates": int(len(cost))}
         finish("tune_ac", best)
     ac_best = stages.load("tune_ac")
 
