@@ -38,7 +38,7 @@ from .control import (
     FeedforwardParams,
     FeedforwardPIController,
 )
-from .errors import SoftforceError, UsageError, check_range
+from .errors import UsageError, check_range
 from .plants import make_plant
 from .rollout import rollout, rollout_trials
 
@@ -161,68 +161,14 @@ def _jit(fn):
 
 
 @functools.lru_cache(maxsize=None)
-def _fixed_fn(plant):
-    """One compiled closed loop for all four fixed-gain controllers.
-
-    P, PI, P+FF and PI+FF are `FeedforwardPIController` with ki = 0 and/or a feedforward
-    weight of 0 (bitwise the same commands as `PController` and `PIController`), so a plant
-    compiles one function for every search and evaluation.
-    """
-    ctrl = FeedforwardPIController()
-    pp = plant.default_params()
-
-    def one(kp_, ki_, ffw, ff, ref, key):
-        params = FeedforwardParams(kp_mps_per_n=kp_, ki_mps_per_ns=ki_, neural=ff["neural"], filter=ff["filter"], ff_scale=ffw)
-        out = rollout(plant, pp, ctrl, params, key, force_ref=ref)
-        return out.trace, out.status
-
-    f = jax.vmap(jax.vmap(one, in_axes=(None, None, None, None, None, 0)), in_axes=(0, 0, None, None, None, None))
-    return _jit(f)
-
-
-@functools.lru_cache(maxsize=None)
-def _ac_fn(plant, n_train):
-    ctrl = ActorCriticController()
-    pp = plant.default_params()
-
-    def one(c, train_ref, eval_ref, key):
-        refs = jax.tree_util.tree_map(lambda a, b: jnp.stack([a] * n_train + [b]), train_ref, eval_ref)
-        out = rollout_trials(plant, pp, ctrl, _ac_params(None, c), key, force_refs=refs)
-        last = jax.tree_util.tree_map(lambda x: x[-1], out.trace)
-        return last, jnp.bitwise_or.reduce(out.status)
-
-    f = jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0)), in_axes=(0, None, None, None))
-    return _jit(f)
-
-
-@functools.lru_cache(maxsize=None)
 def _plant(name):
     return make_plant(name)
-
-
-@functools.lru_cache(maxsize=None)
-def _step_metrics_fn(n_samples):
-    onsets = tr.study_step_onsets(n_samples=n_samples)
-    return jax.jit(jax.vmap(lambda ff, rr: metrics_lib.step_metrics(ff, rr, onsets)))
-
-
-def run_fixed(plant, name, kp, ki, ff, ref, keys):
-    """Rollouts of a fixed-gain controller: candidates (C,) x seeds (S,) -> traces (C, S, T)."""
-    kp = jnp.asarray(kp, float)
-    ki = jnp.zeros_like(kp) if name in ("P", "P+FF") else jnp.asarray(ki, float)
-    ffw = jnp.asarray(1.0 if name in ("P+FF", "PI+FF") else 0.0)
-    return _fixed_fn(plant)(kp, ki, ffw, ff, ref, keys)
 
 
 def _ac_candidate_arrays(shape, cands):
     n = len(next(iter(cands.values())))
     cj = {k: jnp.asarray(v, float) for k, v in cands.items() if k in AC_RANGES}
     return cj | {k: jnp.full(n, v, float) for k, v in AC_STUDY[shape].items()}
-
-
-def run_ac(plant, shape, cands, train_ref, eval_ref, n_train, keys):
-    """Actor-critic: n_train episodes on train_ref, then one on eval_ref (learning on); last-trial traces (C, S, T)."""
-    return _ac_fn(plant, n_train)(_ac_candidate_arrays(shape, cands), train_ref, eval_ref, keys)
 
 
 # Device-side scoring: the searches and the evaluation return per-rollout metrics only (and,
