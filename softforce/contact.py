@@ -74,6 +74,13 @@ class KelvinVoigt:
       stiffness_n_per_m: k (N/m), > 0.
       damping_ns_per_m: c (N s/m), >= 0.
       smooth_width_m: softplus width (m) of the contact switch; 0 for the exact law.
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> law = KelvinVoigt()
+      >>> state, force_n, surface_m = law.step(law.init_state(0.0), jnp.asarray(0.002), 0.008)
+      >>> round(float(force_n), 2)  # 1700 N/m * 2 mm + 60 N s/m * 0.25 m/s
+      18.4
     """
 
     stiffness_n_per_m: jax.Array = 1700.0
@@ -107,6 +114,13 @@ class HuntCrossley:
       exponent: n, in [1, 3].
       damping_s_per_m: d (s/m), >= 0.
       smooth_width_m: softplus width (m) of the contact switch; 0 for the exact law.
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> law = HuntCrossley()
+      >>> state, force_n, surface_m = law.step(law.init_state(0.0), jnp.asarray(0.002), 0.008)
+      >>> round(float(force_n), 1)
+      37.2
     """
 
     stiffness: jax.Array = 2.0e4
@@ -141,6 +155,15 @@ class HystereticSponge:
       k_branch_n_per_m: Maxwell branch stiffnesses (N/m), shape (n_branches,), >= 0.
       tau_branch_s: branch relaxation times (s), shape (n_branches,), > 0.
       smooth_width_m: softplus width (m) of the contact switch; 0 for the exact law.
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> law = HystereticSponge()
+      >>> float(law.instant_stiffness_n_per_m)  # 1300 + 900 + 600 + 600 N/m
+      3400.0
+      >>> state, force_n, surface_m = law.step(law.init_state(0.0), jnp.asarray(0.002), 0.008)
+      >>> round(float(force_n), 2), round(float(surface_m), 4)  # a fast 2 mm poke: N, m
+      (6.8, 0.002)
     """
 
     k_eq_n_per_m: jax.Array = 1300.0
@@ -189,7 +212,19 @@ ContactLaw = KelvinVoigt | HuntCrossley | HystereticSponge
 
 
 def validate_law(law, where: str | None = None) -> None:
-    """Check a contact law's parameters before jit; raises `UsageError` naming the field and range."""
+    """Check a contact law's parameters before jit; raises `UsageError` naming the field and range.
+
+    Args:
+      law: a contact law (`HystereticSponge`, `KelvinVoigt`, `HuntCrossley`).
+      where: name to report the fields under (default: the law's class name).
+
+    Examples:
+      >>> validate_law(default_sponge())
+      >>> validate_law(KelvinVoigt(stiffness_n_per_m=-1.0))
+      Traceback (most recent call last):
+        ...
+      softforce.errors.UsageError: KelvinVoigt.stiffness_n_per_m must be > 0.0 (got -1.0)
+    """
     if not isinstance(law, (KelvinVoigt, HuntCrossley, HystereticSponge)):
         raise UsageError(
             f"contact law must be KelvinVoigt, HuntCrossley or HystereticSponge (got {type(law).__name__})"
@@ -217,6 +252,14 @@ def scaled_sponge(law: HystereticSponge, stiffness_scale=1.0, recovery_scale=1.0
     `stiffness_scale`); the branch relaxation times ``tau_i`` scale by `recovery_scale` (> 1: the
     sponge recovers more slowly). Both may be traced (vmap them for a distribution of sponges).
 
+    Args:
+      law: the `HystereticSponge` to scale.
+      stiffness_scale: factor (dimensionless) on ``k_eq_n_per_m`` and ``k_branch_n_per_m``.
+      recovery_scale: factor (dimensionless) on ``tau_branch_s``.
+
+    Returns:
+      A new `HystereticSponge` (``law`` is unchanged).
+
     Examples:
       >>> s = scaled_sponge(default_sponge(), 1.5, 2.0)
       >>> float(s.k_eq_n_per_m), float(s.tau_branch_s[1])
@@ -236,6 +279,12 @@ class Indentation:
     Attributes:
       force: compressive force on the tool (N), shaped like the depth.
       surface: depth of the sponge top (m), shaped like the depth.
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> out = simulate_indentation(default_sponge(), jnp.zeros(5), 0.008)
+      >>> out.force.shape, out.surface.shape
+      ((5,), (5,))
     """
 
     force: jax.Array
@@ -259,8 +308,9 @@ def simulate_indentation(law, depth, dt, *, initial_depth_m=None) -> Indentation
       depth: tool depth (m, positive into the undeformed sponge), shape (..., T);
         the last axis is time, leading axes are a batch.
       dt: sample period (s), > 0.
-      initial_depth_m: depth at which the sponge was relaxed before the first sample
-        (default: fully relaxed, undeformed sponge).
+      initial_depth_m: depth (m) at which the sponge was relaxed before the first sample,
+        a scalar or shaped like the batch axes of ``depth`` (default: fully relaxed,
+        undeformed sponge).
 
     Returns:
       `Indentation` with ``force`` (N) and ``surface`` (m) shaped like ``depth``.
