@@ -113,6 +113,13 @@ class Log:
       sample_rate_hz: the rate the log was validated against (Hz).
       source: where it came from (file path or a description).
       ignored_columns: columns of the CSV outside the schema.
+
+    Examples:
+      >>> log = synthetic_log(n_trials=2, n_samples=400, seed=0)
+      >>> log.n_samples, log.trial_ids, log.sample_rate_hz
+      (800, (0, 1), 125.0)
+      >>> [(tid, s.start, s.stop) for tid, s in log.trial_slices()]
+      [(0, 0, 400), (1, 400, 800)]
     """
 
     t: np.ndarray
@@ -155,7 +162,12 @@ class Log:
 
 
 def sidecar_path(path: str | os.PathLike) -> Path:
-    """The JSON sidecar of a log: ``run.csv`` -> ``run.csv.json``."""
+    """The JSON sidecar of a log: ``run.csv`` -> ``run.csv.json``.
+
+    Examples:
+      >>> sidecar_path("logs/run.csv").as_posix()
+      'logs/run.csv.json'
+    """
     path = Path(path)
     return path.with_name(path.name + ".json")
 
@@ -185,6 +197,20 @@ def write_log(path, t, z, fz, vz_cmd, trial=None, contact_lost=None, meta=None, 
 
     Values are written with ``repr`` (shortest round-trip), so `read_log` gives the
     same float64 numbers back.
+
+    Examples:
+      >>> import json, tempfile
+      >>> import numpy as np
+      >>> from pathlib import Path
+      >>> tmp = tempfile.TemporaryDirectory()
+      >>> path = Path(tmp.name) / "run.csv"
+      >>> t = np.arange(100) / 125.0  # s, at 125 Hz
+      >>> write_log(path, t, z=0.002 * np.sin(t), fz=5.0 * np.sin(t), vz_cmd=0.002 * np.cos(t))
+      >>> path.read_text().splitlines()[0]
+      't,z,fz,vz_cmd'
+      >>> json.loads(sidecar_path(path).read_text())["sample_rate_hz"]
+      125.0
+      >>> tmp.cleanup()
     """
     cols = {"t": t, "z": z, "fz": fz, "vz_cmd": vz_cmd}
     arrays = {}
@@ -347,6 +373,19 @@ def read_log(
         column (with the closest name), wrong field count, a value that is not a
         finite number, a bad trial id or flag, time not increasing or irregular
         within a trial, a sample rate other than the declared one, a trial too short.
+
+    Examples:
+      >>> import tempfile
+      >>> import numpy as np
+      >>> from pathlib import Path
+      >>> tmp = tempfile.TemporaryDirectory()
+      >>> path = Path(tmp.name) / "run.csv"
+      >>> t = np.arange(100) / 125.0  # s
+      >>> write_log(path, t, z=np.zeros(100), fz=np.zeros(100), vz_cmd=np.zeros(100))
+      >>> log = read_log(path)
+      >>> log.n_samples, log.sample_rate_hz, log.trial_ids, log.contact_lost is None
+      (100, 125.0, (0,), True)
+      >>> tmp.cleanup()
     """
     path = Path(path)
     err = _LogError(path)
@@ -510,8 +549,17 @@ class Scaler:
     """Standardisation ``(x - mean) / scale`` (like sklearn's StandardScaler), a pytree.
 
     Attributes:
-      mean: per-feature mean, shape (d,) or ().
-      scale: per-feature standard deviation (ddof 0; 1 where it is 0), same shape.
+      mean: per-feature mean, in the feature's unit (e.g. N, m or m/s), shape (d,) or ().
+      scale: per-feature standard deviation, in the feature's unit (ddof 0; 1 where it is 0),
+        same shape.
+
+    Examples:
+      >>> import numpy as np
+      >>> sc = Scaler.fit(np.array([[0.0, 1.0], [2.0, 1.0]]))
+      >>> sc.mean.tolist(), sc.scale.tolist()  # a constant feature keeps scale 1
+      ([1.0, 1.0], [1.0, 1.0])
+      >>> sc.transform(np.array([2.0, 1.0])).tolist(), sc.inverse_transform(np.array([1.0, 0.0])).tolist()
+      ([1.0, 0.0], [2.0, 1.0])
     """
 
     mean: jax.Array
@@ -556,6 +604,12 @@ class TrialSignals:
       z_filt: filtered position (m).
       fz_filt: filtered force (N).
       contact_lost: flags or None.
+
+    Examples:
+      >>> ds = make_dataset(synthetic_log(n_trials=2, n_samples=400, seed=0))
+      >>> sig = ds.trials[1]
+      >>> sig.trial_id, sig.z_raw.shape, sig.z_filt.shape
+      (1, (400,), (400,))
     """
 
     source: str
@@ -587,6 +641,14 @@ class Dataset:
       seed: seed of the split.
       test_fraction: fraction of all samples in the test split.
       val_fraction: fraction of the rest in the validation split.
+
+    Examples:
+      >>> ds = make_dataset(synthetic_log(n_trials=2, n_samples=400, seed=0), seed=0)
+      >>> ds.n_samples, ds.summary()["n_train"]
+      (796, 510)
+      >>> X, y = ds.split("train")  # N, m, m; m/s
+      >>> X.shape, y.shape, ds.scaled("train")[0].dtype
+      ((510, 3), (510,), dtype('float32'))
     """
 
     X: np.ndarray
@@ -657,6 +719,14 @@ def trial_features(z_m, fz_n, sample_rate_hz: float, cutoff_hz: float = FILTER_C
       ``[F_t, p_(t-1), p_t]`` for t = 1 .. n-2, y of shape (n - 2,) with
       ``(p_(t+1) - p_t) * sample_rate_hz`` (m/s), and the filtered signals (n,).
       Computed in float64.
+
+    Examples:
+      >>> import numpy as np
+      >>> t = np.arange(400) / 125.0  # s
+      >>> z = 0.002 * np.sin(2 * np.pi * 0.2 * t)  # m
+      >>> X, y, z_filt, fz_filt = trial_features(z, 1700.0 * z, 125.0)
+      >>> X.shape, y.shape, z_filt.shape
+      ((398, 3), (398,), (400,))
     """
     with jax.enable_x64(True):
         zf = np.asarray(butterworth_lowpass(np.asarray(z_m, np.float64), cutoff_hz, sample_rate_hz, order, zero_phase=True))
@@ -704,6 +774,12 @@ def make_dataset(
 
     Raises:
       UsageError: no logs, mixed sample rates, bad fractions, too few samples.
+
+    Examples:
+      >>> log = synthetic_log(n_trials=2, n_samples=400, seed=0)
+      >>> ds = make_dataset(log, seed=0, test_fraction=0.1)
+      >>> ds.n_samples, len(ds.test_idx), len(ds.trials)  # 2 samples per trial have no neighbour
+      (796, 80, 2)
     """
     if isinstance(logs, Log):
         logs = [logs]
@@ -808,6 +884,11 @@ def synthetic_log(
     Returns:
       A `Log` with a ``trial`` and a ``contact_lost`` column and its generating
       parameters in ``meta``.
+
+    Examples:
+      >>> log = synthetic_log(n_trials=2, n_samples=400, seed=0)
+      >>> log.z.shape, log.trial_ids, log.meta["rest_depth_m"]
+      ((800,), (0, 1), 0.006)
     """
     from . import contact
 
