@@ -106,6 +106,15 @@ class IdentifyConfig:
         position, or None. Position noise enters the model's input: through the sponge's
         fast branch it would bias the fit (errors in variables) towards a softer, slower
         fast branch; 5 Hz keeps the excitation (below 1-2 Hz) and removes most of the noise.
+
+    Examples:
+      >>> cfg = IdentifyConfig(law="kelvin_voigt", preload_depth_m=0.006, z_filter_hz=0.0)
+      >>> cfg.law, cfg.preload_depth_m, cfg.z_filter_hz  # z_filter_hz=0: no filter
+      ('kelvin_voigt', 0.006, None)
+      >>> IdentifyConfig(law="spring")
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: law must be one of hysteretic, kelvin_voigt, hunt_crossley (got 'spring')
     """
 
     law: str = "hysteretic"
@@ -186,7 +195,22 @@ class IdentifyResult:
 
 
 def initial_params(cfg: IdentifyConfig, preload_depth_m: float = DEFAULT_PRELOAD_DEPTH_M) -> dict:
-    """A starting guess in physical units: the study's default laws, branch times spread 0.1-10 s."""
+    """A starting guess in physical units: the study's default laws, branch times spread 0.1-10 s.
+
+    Args:
+      cfg: the `IdentifyConfig` (its ``law`` and ``n_branches``).
+      preload_depth_m: the starting preload depth (m).
+
+    Returns:
+      The law's parameters, named with their units as in `IdentifyResult.params` (N/m, s,
+      N s/m; per-branch values as arrays), and ``preload_depth_m`` (m).
+
+    Examples:
+      >>> sorted(initial_params(IdentifyConfig(law="kelvin_voigt")))
+      ['damping_ns_per_m', 'preload_depth_m', 'stiffness_n_per_m']
+      >>> initial_params(IdentifyConfig(n_branches=5))["tau_branch_s"].round(2).tolist()
+      [0.1, 0.32, 1.0, 3.16, 10.0]
+    """
     if cfg.law == "hysteretic":
         d = contact.default_sponge()
         n = cfg.n_branches
@@ -233,7 +257,19 @@ def _from_theta(law: str, th: dict) -> tuple[object, jax.Array]:
 
 
 def law_of(cfg: IdentifyConfig, params: dict):
-    """The `softforce.contact` law of physical parameters (as in `IdentifyResult.params`)."""
+    """The `softforce.contact` law of physical parameters (as in `IdentifyResult.params`).
+
+    Args:
+      cfg: the `IdentifyConfig` (its ``law``).
+      params: physical parameters, named with their units (N/m, s, N s/m, m), as
+        `initial_params` or `IdentifyResult.params`.
+
+    Examples:
+      >>> p = {"stiffness_n_per_m": 1300.0, "damping_ns_per_m": 20.0, "preload_depth_m": 0.006}
+      >>> law = law_of(IdentifyConfig(law="kelvin_voigt"), p)
+      >>> type(law).__name__, round(float(law.stiffness_n_per_m), 1), round(float(law.damping_ns_per_m), 1)
+      ('KelvinVoigt', 1300.0, 20.0)
+    """
     law, _ = _from_theta(cfg.law, _to_theta(cfg.law, params))
     return law
 
@@ -309,6 +345,12 @@ def predict_force(law, z_m, preload_depth_m, dt_s: float) -> jax.Array:
 
     Returns:
       Predicted zeroed force (N), shaped like `z_m`.
+
+    Examples:
+      >>> from softforce.contact import KelvinVoigt
+      >>> f = predict_force(KelvinVoigt(), jnp.array([0.0, 0.001, 0.002]), 0.006, 0.008)
+      >>> f.shape, float(f[0]), bool(f[2] > f[1] > 0)  # zero at the start, then pressing harder
+      ((3,), 0.0, True)
     """
     out = contact.simulate_indentation(law, preload_depth_m + z_m, dt_s, initial_depth_m=preload_depth_m)
     return out.force - out.force[..., :1]
@@ -551,8 +593,27 @@ def simulated_log(
     ``max |z| = amplitude_m``; with the default 7 mm around a 6 mm preload the tool leaves
     the sponge now and then. The force is `predict_force` plus N(0, noise_n^2).
 
+    Args:
+      law: the `softforce.contact` law that makes the force.
+      n_trials: trials (>= 1).
+      n_samples: samples per trial.
+      preload_depth_m: depth at trial start (m), the sponge relaxed there.
+      amplitude_m: largest absolute position excursion of a trial (m).
+      frequency_range_hz: (low, high) of the sines' frequencies (Hz).
+      noise_n: standard deviation of the force noise (N).
+      sample_rate_hz: sample rate (Hz).
+      seed: seed of the sines and the noise.
+
     Returns:
       A `softforce.data.Log` whose sidecar meta holds ``preload_depth_m`` and the law.
+
+    Examples:
+      >>> from softforce.contact import default_sponge
+      >>> log = simulated_log(default_sponge(), n_trials=2, n_samples=20, seed=1)
+      >>> log.z.shape, sorted(set(log.trial.tolist())), round(float(abs(log.z).max()), 6)
+      ((40,), [0, 1], 0.007)
+      >>> log.meta["preload_depth_m"], log.sample_rate_hz
+      (0.006, 125.0)
     """
     from .data import Log
 
@@ -647,7 +708,19 @@ def _plot(path: Path, log, cfg: IdentifyConfig, res: IdentifyResult) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The ``softforce identify`` options; those that set an `IdentifyConfig` field have its name as dest."""
+    """The ``softforce identify`` options; those that set an `IdentifyConfig` field have its name as dest.
+
+    Args:
+      p: the parser to add them to.
+
+    Examples:
+      >>> import argparse
+      >>> parser = argparse.ArgumentParser()
+      >>> add_arguments(parser)
+      >>> args = parser.parse_args(["--data", "log.csv", "--out", "fit", "--preload-depth", "0.004"])
+      >>> args.preload_depth_m, args.n_branches
+      (0.004, 3)
+    """
     d = IdentifyConfig()
     p.add_argument("--data", required=True, metavar="CSV",
                    help="log CSV, columns t (s), z (m), fz (N), vz_cmd (m/s)[, trial]; a sidecar LOG.csv.json is read")
@@ -676,11 +749,32 @@ CONFIG_CLASS = IdentifyConfig
 
 
 def config_from_args(args) -> IdentifyConfig:
-    """The `IdentifyConfig` of parsed arguments (`softforce.config.from_args`)."""
+    """The `IdentifyConfig` of parsed arguments (`softforce.config.from_args`).
+
+    Args:
+      args: the `argparse.Namespace` of a parser set up by `add_arguments`.
+
+    Examples:
+      >>> import argparse
+      >>> parser = argparse.ArgumentParser()
+      >>> add_arguments(parser)
+      >>> args = parser.parse_args(["--data", "log.csv", "--out", "fit", "--law", "kelvin_voigt", "--z-filter", "0"])
+      >>> cfg = config_from_args(args)
+      >>> cfg.law, cfg.z_filter_hz, cfg.holdout_fraction
+      ('kelvin_voigt', None, 0.2)
+    """
     return from_args(IdentifyConfig, args)
 
 
 def main(args) -> int:
+    """Run ``softforce identify``: fit the log ``args.data`` and write the outputs in ``args.out``.
+
+    Args:
+      args: the `argparse.Namespace` of a parser set up by `add_arguments`.
+
+    Returns:
+      The exit status, 0.
+    """
     from .data import read_log
 
     cfg = config_from_args(args)
