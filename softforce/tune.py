@@ -100,18 +100,27 @@ class TuneConfig:
       batch: rollouts (seeds, and sponges when robust) averaged per step.
       learning_rate: Adam's initial step (in log-gain units); decays by cosine to
         ``final_lr_fraction`` of it.
-      final_lr_fraction: in (0, 1].
-      b1: Adam's first-moment decay.
-      b2: Adam's second-moment decay.
-      clip_norm: global gradient-norm clip.
+      final_lr_fraction: in (0, 1] (dimensionless).
+      b1: Adam's first-moment decay (dimensionless, in [0, 1)).
+      b2: Adam's second-moment decay (dimensionless, in [0, 1)).
+      clip_norm: global gradient-norm clip (N^2 per unit log gain, the cost's gradient).
       init_kp: initial kp (m/s per N); default the geometric centre of the study's
         declared search range.
       init_ki: initial ki (m/s per N s); default as `init_kp`.
-      init_ff_scale: initial feedforward weight (with a model).
+      init_ff_scale: initial feedforward weight (dimensionless; with a model).
       tune_ff_scale: also tune the feedforward weight (with a model).
-      stiffness_range: (low, high) of the sponge stiffness scale, drawn log-uniformly per
-        rollout; (1, 1) tunes on the nominal sponge only.
+      stiffness_range: (low, high) of the sponge stiffness scale (dimensionless multiplier),
+        drawn log-uniformly per rollout; (1, 1) tunes on the nominal sponge only.
       seed: seed of the sensor noise and the sponge draws.
+
+    Examples:
+      >>> cfg = TuneConfig(controller="P", n_steps=200, stiffness_range=(0.5, 2.0))
+      >>> cfg.controller, cfg.stiffness_range, f"{cfg.init_kp:.3g}"  # init_kp: centre of the kp range (m/s per N)
+      ('P', (0.5, 2.0), '0.000316')
+      >>> TuneConfig(stiffness_range=(2.0, 0.5))
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: TuneConfig.stiffness_range must have low <= high (got (2.0, 0.5))
     """
 
     controller: str = "PI"
@@ -186,7 +195,19 @@ class TuneResult:
 
 
 def initial_theta(cfg: TuneConfig, with_ff: bool = False) -> dict:
-    """The optimiser's starting point: logs of the initial gains."""
+    """The optimiser's starting point: logs of the initial gains.
+
+    Args:
+      cfg: the `TuneConfig` (controller, ``init_kp`` (m/s per N), ``init_ki`` (m/s per N s),
+        ``init_ff_scale``).
+      with_ff: a feedforward model is tuned too (adds ``log_ff_scale`` when
+        ``cfg.tune_ff_scale``).
+
+    Examples:
+      >>> theta = initial_theta(TuneConfig(controller="P", init_kp=1e-3))
+      >>> sorted(theta), round(float(jnp.exp(theta["log_kp"])), 6)
+      (['log_kp'], 0.001)
+    """
     theta = {"log_kp": jnp.log(jnp.asarray(cfg.init_kp, dtype=float))}
     if cfg.controller == "PI":
         theta["log_ki"] = jnp.log(jnp.asarray(cfg.init_ki, dtype=float))
@@ -196,7 +217,22 @@ def initial_theta(cfg: TuneConfig, with_ff: bool = False) -> dict:
 
 
 def gains_of(theta: dict, cfg: TuneConfig, ff=None) -> dict:
-    """Physical gains of log-parameters: ``kp_mps_per_n``, ``ki_mps_per_ns`` (0 for P), ``ff_scale``."""
+    """Physical gains of log-parameters: ``kp_mps_per_n``, ``ki_mps_per_ns`` (0 for P), ``ff_scale``.
+
+    Args:
+      theta: log-parameters, as `initial_theta` or `TuneResult.theta`.
+      cfg: the `TuneConfig` (``init_ff_scale`` when the weight is not tuned).
+      ff: the feedforward, or None (then no ``ff_scale``).
+
+    Returns:
+      ``kp_mps_per_n`` (m/s per N), ``ki_mps_per_ns`` (m/s per N s)[, ``ff_scale``], as arrays.
+
+    Examples:
+      >>> cfg = TuneConfig(init_kp=1e-3, init_ki=1e-2)
+      >>> gains = gains_of(initial_theta(cfg), cfg)
+      >>> {k: round(float(v), 6) for k, v in gains.items()}
+      {'kp_mps_per_n': 0.001, 'ki_mps_per_ns': 0.01}
+    """
     out = {"kp_mps_per_n": jnp.exp(theta["log_kp"]),
            "ki_mps_per_ns": jnp.exp(theta["log_ki"]) if "log_ki" in theta else jnp.zeros_like(theta["log_kp"])}
     if ff is not None:
@@ -234,6 +270,12 @@ def make_cost(cfg: TuneConfig, *, plant=None, ff=None, smooth: bool = True, safe
       ``cost(theta, key)``: the force MSE of one rollout whose sensor noise and sponge
       stiffness scale (log-uniform in ``cfg.stiffness_range``) come from `key`; pure,
       works under `jax.grad`, `jax.jit` and `jax.vmap` over keys.
+
+    Examples:
+      >>> cfg = TuneConfig(n_steps=200, sensors="ideal")
+      >>> cost = make_cost(cfg)  # cheap: the rollout compiles on the first call
+      >>> callable(cost)  # cost(initial_theta(cfg), jax.random.key(0)) -> MSE (N^2)
+      True
     """
     from .plants import AxisPlant
 
@@ -524,12 +566,31 @@ def benchmark(
     gains are evaluated on the same ``eval_seeds`` held-out seeds (exact sponge). Prints and
     returns the numbers; ``progress`` shows tqdm bars over the grid's chunks and the tuning.
 
+    Args:
+      cfg: the `TuneConfig` of the tuning and of every rollout.
+      grid_side: grid points per gain.
+      grid_seeds: seeds each grid candidate is scored on.
+      eval_seeds: held-out seeds of the comparison.
+      budget_fraction: largest allowed ratio of the tuning's rollouts to the grid's
+        (dimensionless).
+      plant: the plant (default: the axis plant).
+      log: where the one-line messages go.
+      progress: show tqdm bars.
+
     Returns:
       ``{"grid": {...}, "tuned": {...}, "gradient_cost": {...}, "budget_ok", "tuned_beats_grid", "config"}``;
       costs in N^2, times in s.
 
     Raises:
       UsageError: the tuning would use more rollouts than the budget.
+
+    Examples:
+      The budget is checked before anything runs:
+
+      >>> benchmark(TuneConfig(iterations=100, batch=2), grid_side=4, grid_seeds=2)
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: tuning counts 600 rollouts (iterations x batch x 3), more than 0.1 of the grid's 32; lower --iterations or --batch
     """
     grid_rollouts = (grid_side ** 2 if cfg.controller == "PI" else grid_side) * grid_seeds
     tune_rollouts = cfg.iterations * cfg.batch * ROLLOUTS_PER_GRADIENT
@@ -632,7 +693,19 @@ def _plot_tracking(path: Path, cfg: TuneConfig, res: TuneResult, ff) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The ``softforce tune`` options; those that set a `TuneConfig` field have its name as dest."""
+    """The ``softforce tune`` options; those that set a `TuneConfig` field have its name as dest.
+
+    Args:
+      p: the parser to add them to.
+
+    Examples:
+      >>> import argparse
+      >>> parser = argparse.ArgumentParser()
+      >>> add_arguments(parser)
+      >>> args = parser.parse_args(["--out", "tuned", "--controller", "P", "--init-kp", "0.001"])
+      >>> args.controller, args.init_kp, args.n_steps
+      ('P', 0.001, 3300)
+    """
     d = TuneConfig()
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (tuned.json, history.png, tracking.png, config.json, manifest.json)")
     p.add_argument("--controller", choices=CONTROLLERS, default=d.controller, help="P or PI (with --model: P+FF or PI+FF)")
@@ -670,11 +743,31 @@ CONFIG_CLASS = TuneConfig
 
 
 def config_from_args(args) -> TuneConfig:
-    """The `TuneConfig` of parsed arguments (`softforce.config.from_args`); ``LO,HI`` is parsed here."""
+    """The `TuneConfig` of parsed arguments (`softforce.config.from_args`); ``LO,HI`` is parsed here.
+
+    Args:
+      args: the `argparse.Namespace` of a parser set up by `add_arguments`.
+
+    Examples:
+      >>> import argparse
+      >>> parser = argparse.ArgumentParser()
+      >>> add_arguments(parser)
+      >>> cfg = config_from_args(parser.parse_args(["--out", "tuned", "--stiffness-range", "0.5,2"]))
+      >>> cfg.stiffness_range, cfg.controller
+      ((0.5, 2.0), 'PI')
+    """
     return from_args(TuneConfig, args, convert={"stiffness_range": _pair})
 
 
 def main(args) -> int:
+    """Run ``softforce tune``: tune, report and (with ``--benchmark``) compare, into ``args.out``.
+
+    Args:
+      args: the `argparse.Namespace` of a parser set up by `add_arguments`.
+
+    Returns:
+      The exit status, 0.
+    """
     from tqdm import tqdm
 
     cfg = config_from_args(args)
