@@ -123,6 +123,15 @@ class SweepConfig:
       n_steps: samples per rollout (3300, one trial of 26.4 s, by default).
       chunk_size: rollouts per jitted call (>= 1), padded up to a multiple of the devices.
       seed: master seed (sensor noise, random gains).
+
+    Examples:
+      >>> cfg = SweepConfig(kp=(1e-3, 3e-3), ki=(1e-2, 3e-2), references=("step/old",), n_seeds=3)
+      >>> cfg.n_gains, cfg.n_points, cfg.n_chunks
+      (4, 12, 1)
+      >>> SweepConfig(kp=(2.0,))  # kp in m/s per N
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: SweepConfig.kp must be in (0.0, 1.0] (got array of shape (1,), min 2, max 2)
     """
 
     controller: str = "PI"
@@ -172,6 +181,7 @@ class SweepConfig:
 
     @property
     def n_chunks(self) -> int:
+        """Number of jitted calls of the sweep (``n_points / chunk_size``, rounded up)."""
         return math.ceil(self.n_points / self.chunk_size)
 
 
@@ -214,7 +224,15 @@ def sweep_points(cfg: SweepConfig) -> dict[str, np.ndarray]:
     Returns:
       ``{"kp", "ki", "reference", "stiffness_scale", "recovery_scale", "seed"}``, each of
       shape (n_points,): gains (m/s per N, m/s per N s), the index into ``cfg.references``,
-      the two sponge scales and the seed index.
+      the two sponge scales (dimensionless multipliers) and the seed index.
+
+    Examples:
+      >>> cfg = SweepConfig(controller="P", kp=(1e-3, 2e-3), references=("sinusoid/old", "step/old"), n_seeds=2)
+      >>> points = sweep_points(cfg)
+      >>> points["kp"].tolist()  # gains outermost
+      [0.001, 0.001, 0.001, 0.001, 0.002, 0.002, 0.002, 0.002]
+      >>> points["reference"].tolist(), points["seed"].tolist()  # seeds innermost
+      ([0, 0, 1, 1, 0, 0, 1, 1], [0, 1, 0, 1, 0, 1, 0, 1])
     """
     kp, ki = _gains(cfg)
     g, r, s, q, n = np.meshgrid(
@@ -255,6 +273,20 @@ def make_evaluator(cfg: SweepConfig, plant=None, plant_params=None, safety: Safe
       ``(fn, sharding)``: ``fn(points)`` takes a dict of arrays shaped (B,) like
       `sweep_points` (B a multiple of the device count), sharded with ``sharding``, and
       returns a dict of `METRICS`, each (B,), replicated on every device.
+
+    Examples:
+      Building the function is cheap; it compiles on its first call:
+
+      >>> cfg = SweepConfig(controller="P", kp=(1e-3,), references=("step/old",), n_seeds=1, n_steps=200)
+      >>> fn, sharding = make_evaluator(cfg)
+      >>> sharding.spec == jax.sharding.PartitionSpec("sweep"), sharding.mesh.size == len(jax.devices())
+      (True, True)
+      >>> from softforce.contact import KelvinVoigt
+      >>> from softforce.plants import AxisPlant
+      >>> make_evaluator(cfg, plant_params=AxisPlant().default_params().replace(contact=KelvinVoigt()))
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: sweeps scale a HystereticSponge's stiffness and recovery times; got a KelvinVoigt
     """
     from .contact import HystereticSponge
     from .plants import AxisPlant
@@ -414,6 +446,20 @@ def run_sweep(
     Returns:
       ``{"n_points", "n_chunks", "computed_chunks", "skipped_chunks", "devices", "csv",
       "best"}`` (best: the `summary.json` content).
+
+    Raises:
+      UsageError: `out_dir` holds a sweep with another configuration.
+
+    Examples:
+      A folder that holds another sweep is refused before anything runs:
+
+      >>> import json, pathlib, tempfile
+      >>> out = pathlib.Path(tempfile.mkdtemp())
+      >>> _ = (out / "config.json").write_text(json.dumps({"controller": "P"}))
+      >>> run_sweep(out, SweepConfig(n_steps=200), progress=False)  # doctest: +ELLIPSIS
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: ... holds a sweep with other settings ...
     """
     from tqdm import tqdm
 
@@ -631,7 +677,19 @@ def _values(text: str, name: str, *, integer=False) -> tuple:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The ``softforce sweep`` options; those that set a `SweepConfig` field have its name as dest."""
+    """The ``softforce sweep`` options; those that set a `SweepConfig` field have its name as dest.
+
+    Args:
+      p: the parser to add them to.
+
+    Examples:
+      >>> import argparse
+      >>> parser = argparse.ArgumentParser()
+      >>> add_arguments(parser)
+      >>> args = parser.parse_args(["--out", "sweep", "--kp", "1e-4:1e-2:3", "--seeds", "4"])
+      >>> args.kp, args.n_seeds  # lists stay text until config_from_args
+      ('1e-4:1e-2:3', 4)
+    """
     d = SweepConfig()
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output folder (results.csv, summary.json, heatmaps, config.json); a rerun with the same options resumes")
@@ -673,7 +731,20 @@ CONFIG_CLASS = SweepConfig
 
 
 def config_from_args(args) -> SweepConfig:
-    """The `SweepConfig` of parsed arguments; list flags (``a,b,c``, ``lo:hi:n``) are parsed here."""
+    """The `SweepConfig` of parsed arguments; list flags (``a,b,c``, ``lo:hi:n``) are parsed here.
+
+    Args:
+      args: the `argparse.Namespace` of a parser set up by `add_arguments`.
+
+    Examples:
+      >>> import argparse
+      >>> parser = argparse.ArgumentParser()
+      >>> add_arguments(parser)
+      >>> args = parser.parse_args(["--out", "sweep", "--controller", "P", "--kp", "1e-4:1e-2:3", "--references", "step/old"])
+      >>> cfg = config_from_args(args)
+      >>> cfg.kp, cfg.ki, cfg.references  # kp in m/s per N; ki is 0 for P
+      ((0.0001, 0.001, 0.01), (0.0,), ('step/old',))
+    """
     cfg = from_args(SweepConfig, args, convert={
         "kp": lambda t: _values(t, "kp"), "ki": lambda t: _values(t, "ki"), "references": _references,
         "stiffness_scales": lambda t: _values(t, "stiffness"), "recovery_scales": lambda t: _values(t, "recovery"),
@@ -688,6 +759,15 @@ def init_distributed(coordinator=None, num_processes=None, process_id=None) -> N
       coordinator: ``"host:port"`` of process 0, or None to auto-detect (Slurm, Open MPI, TPU pods, ...).
       num_processes: number of processes, or None to auto-detect.
       process_id: this process's index, or None to auto-detect.
+
+    Raises:
+      UsageError: only some of the three are given, or `process_id` is out of range.
+
+    Examples:
+      >>> init_distributed(coordinator="10.0.0.1:1234")
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: --coordinator, --num-processes and --process-id go together (or use --distributed alone)
     """
     given = [v is not None for v in (coordinator, num_processes, process_id)]
     if any(given) and not all(given):
@@ -699,6 +779,14 @@ def init_distributed(coordinator=None, num_processes=None, process_id=None) -> N
 
 
 def main(args) -> int:
+    """Run ``softforce sweep`` (on several hosts with ``--distributed``) into ``args.out``.
+
+    Args:
+      args: the `argparse.Namespace` of a parser set up by `add_arguments`.
+
+    Returns:
+      The exit status, 0.
+    """
     if args.distributed or args.coordinator is not None or args.num_processes is not None or args.process_id is not None:
         init_distributed(args.coordinator, args.num_processes, args.process_id)
     cfg = config_from_args(args)
