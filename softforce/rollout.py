@@ -46,6 +46,11 @@ class SafetyLimits:
       max_force_n: a measured force beyond +-this (N, relative to the trial-start zero)
         is a protective stop: the arm halts (zero velocity) for the rest of the trial
         and the trial is flagged.
+
+    Examples:
+      >>> limits = SafetyLimits(max_force_n=20.0)
+      >>> limits.max_speed_mps, limits.max_force_n  # m/s, N
+      (0.05, 20.0)
     """
 
     max_speed_mps: float = 0.05
@@ -71,6 +76,8 @@ class Trace:
       status: plant health bit field (sticky).
       fault: `softforce.sensors.FAULT_*` bits of the faults behind the readings at t
         (force_n, z_m): sensor faults on them and cell faults of the period that produced them.
+
+    The module docstring's example shows a trace.
     """
 
     force_n: jax.Array
@@ -98,6 +105,8 @@ class RolloutResult:
       status: plant health bits | STATUS_PROTECTIVE_STOP if the force limit tripped.
       first_bad_step: first sample of a health flag (-1: none).
       stop_step: sample of the protective stop (-1: none).
+
+    The module docstring's example shows one; that of `failures` builds one by hand.
     """
 
     trace: Trace
@@ -146,6 +155,9 @@ def rollout(
 
     Returns:
       `RolloutResult`.
+
+    The module docstring's example runs one jitted trial (a tiny one still costs seconds of XLA compile,
+    so it is not repeated here).
     """
     refs = [r for r in (force_ref, position_ref) if r is not None]
     if n_steps is None:
@@ -276,6 +288,14 @@ class Failure:
         protective stop alone).
       stop_step: sample of the protective stop (-1: none).
       text: one line naming all of it.
+
+    Examples:
+      >>> import numpy as np
+      >>> r = RolloutResult(trace=None, plant_state=None, ctrl_state=None, status=np.array([0, 4]),
+      ...                   first_bad_step=np.array([-1, -1]), stop_step=np.array([-1, 7]))
+      >>> f = failures(r)[0]
+      >>> f.index, f.status, f.first_bad_step, f.stop_step
+      (1, 4, -1, 7)
     """
 
     index: int
