@@ -76,8 +76,18 @@ class ReproduceConfig:
       tune_seeds: seeds each candidate is scored on.
       eval_seeds: held-out seeds of the final evaluation (>= 5).
       ac_train_trials: actor-critic training episodes before evaluation (2 in the study).
-      tune_plant, eval_plant: ``"axis"`` or ``"mjx"``.
+      tune_plant: plant of data collection and tuning, ``"axis"`` or ``"mjx"``.
+      eval_plant: plant of the final evaluation, ``"axis"`` or ``"mjx"``.
       seed: master seed.
+
+    Examples:
+      >>> cfg = SCALES["tiny"]
+      >>> cfg.collect_trials, cfg.epochs, cfg.n_candidates, cfg.eval_plant
+      (5, 3, 4, 'axis')
+      >>> ReproduceConfig(eval_plant="gpu")
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: eval_plant must be 'axis' or 'mjx' (got 'gpu')
     """
 
     scale: str = "cpu"
@@ -118,7 +128,23 @@ def _log_grid(lo, hi, n):
 
 
 def gain_candidates(name: str, n: int) -> dict[str, np.ndarray]:
-    """The declared search grid of a fixed-gain controller: n candidates (a 2-D grid for PI)."""
+    """The declared search grid of a fixed-gain controller: n candidates (a 2-D grid for PI).
+
+    Args:
+      name: the controller, one of `CONTROLLERS` but ``"AC"``.
+      n: candidates; for PI and PI+FF the grid is round(sqrt(n)) per gain.
+
+    Returns:
+      ``{"kp", "ki"}``: gains (m/s per N, m/s per N s; ki 0 for P and P+FF), log-spaced
+      over `KP_RANGE` and `KI_RANGE`.
+
+    Examples:
+      >>> c = gain_candidates("PI", 4)  # a 2 x 2 grid over the ranges' ends
+      >>> [f"{v:g}" for v in c["kp"]], [f"{v:g}" for v in c["ki"]]
+      (['1e-05', '1e-05', '0.01', '0.01'], ['0.0001', '0.1', '0.0001', '0.1'])
+      >>> [f"{v:g}" for v in gain_candidates("P", 3)["kp"]]
+      ['1e-05', '0.000316228', '0.01']
+    """
     if name in ("P", "P+FF"):
         return {"kp": _log_grid(*KP_RANGE, n), "ki": np.zeros(n)}
     side = max(int(round(np.sqrt(n))), 1)
@@ -127,7 +153,22 @@ def gain_candidates(name: str, n: int) -> dict[str, np.ndarray]:
 
 
 def ac_candidates(n: int, seed: int) -> dict[str, np.ndarray]:
-    """Random search candidates of the actor-critic (log-uniform in `AC_RANGES`, lam uniform)."""
+    """Random search candidates of the actor-critic (log-uniform in `AC_RANGES`, lam uniform).
+
+    Args:
+      n: candidates.
+      seed: seed of the draw.
+
+    Returns:
+      ``{name: (n,) array}`` for each hyperparameter of `AC_RANGES`.
+
+    Examples:
+      >>> c = ac_candidates(3, seed=0)
+      >>> sorted(c)
+      ['actor_lr', 'critic_lr', 'explore_boost', 'explore_var', 'lam']
+      >>> c["lam"].shape, bool(((c["lam"] >= 0.5) & (c["lam"] <= 0.95)).all())
+      ((3,), True)
+    """
     rng = np.random.default_rng(seed)
     out = {}
     for k, (lo, hi) in AC_RANGES.items():
@@ -296,7 +337,33 @@ def _load_ff(model_dir: Path):
 
 
 def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True, log=print) -> dict:
-    """Run the study end to end into `out_dir`; returns the results dict (also `results.json`)."""
+    """Run the study end to end into `out_dir`; returns the results dict (also `results.json`).
+
+    Args:
+      out_dir: output folder; a rerun with the same `cfg` skips the finished stages.
+      cfg: the `ReproduceConfig` (a preset of `SCALES` or its own).
+      progress: show tqdm bars.
+      log: where the one-line messages go.
+
+    Returns:
+      The results: per reference shape and ``old``/``new`` reference, per controller, the
+      MSE (N^2), contact losses, failed trials and (steps) transitions (samples); the tuned
+      gains (m/s per N, m/s per N s), the model's test MAE (m/s) and timings (s).
+
+    Raises:
+      UsageError: `out_dir` holds a run with another configuration.
+
+    Examples:
+      A folder that holds another run is refused before anything runs:
+
+      >>> import json, pathlib, tempfile
+      >>> out = pathlib.Path(tempfile.mkdtemp())
+      >>> _ = (out / "config.json").write_text(json.dumps({"scale": "paper"}))
+      >>> reproduce(out, SCALES["tiny"], progress=False)  # doctest: +ELLIPSIS
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: ... holds a run with another configuration ...
+    """
     from tqdm import tqdm
 
     out = Path(out_dir)
@@ -600,7 +667,19 @@ def _plots(out: Path, r, traces) -> None:
 
 
 def add_arguments(p) -> None:
-    """The ``softforce reproduce`` options; those that set a `ReproduceConfig` field have its name as dest."""
+    """The ``softforce reproduce`` options; those that set a `ReproduceConfig` field have its name as dest.
+
+    Args:
+      p: the parser to add them to.
+
+    Examples:
+      >>> import argparse
+      >>> parser = argparse.ArgumentParser()
+      >>> add_arguments(parser)
+      >>> args = parser.parse_args(["--out", "study", "--scale", "tiny"])
+      >>> args.scale, args.eval_seeds  # None: the preset's
+      ('tiny', None)
+    """
     p.add_argument("--out", required=True, metavar="DIR",
                    help="output folder (results.json, tables.md, *.png, config.json); a rerun into it resumes finished stages")
     p.add_argument("--scale", choices=sorted(SCALES), default="cpu",
@@ -619,11 +698,31 @@ CONFIG_CLASS = ReproduceConfig
 
 
 def config_from_args(args) -> ReproduceConfig:
-    """The preset ``--scale`` with the fields set on the command line or in ``--config``."""
+    """The preset ``--scale`` with the fields set on the command line or in ``--config``.
+
+    Args:
+      args: the `argparse.Namespace` of a parser set up by `add_arguments`.
+
+    Examples:
+      >>> import argparse
+      >>> parser = argparse.ArgumentParser()
+      >>> add_arguments(parser)
+      >>> cfg = config_from_args(parser.parse_args(["--out", "study", "--scale", "tiny", "--eval-seeds", "3"]))
+      >>> cfg.scale, cfg.eval_seeds, cfg.epochs  # epochs: the tiny preset's
+      ('tiny', 3, 3)
+    """
     return from_args(ReproduceConfig, args, base=SCALES[args.scale])
 
 
 def main(args) -> int:
+    """Run ``softforce reproduce`` into ``args.out`` under its output lock.
+
+    Args:
+      args: the `argparse.Namespace` of a parser set up by `add_arguments`.
+
+    Returns:
+      The exit status, 0.
+    """
     cfg = config_from_args(args)
     with OutputLock(args.out):
         reproduce(args.out, cfg)
