@@ -47,15 +47,28 @@ class CollectConfig:
 
     Attributes:
       n_trials: number of trials (rollouts).
-      n_samples: samples per trial (3300 in the study).
+      n_samples: samples per trial at 125 Hz (3300 = 26.4 s in the study).
       seed: PRNG seed.
       plant: ``"axis"`` or ``"mjx"``.
       a_mps_per_n: compliance admittance a (m/s per N).
       kp_per_s: compliance position gain (1/s).
-      stiffness_spread: per-trial sponge stiffness variation, relative (0: the nominal sponge).
-      amplitude_range_m: amplitudes of the random position references (m).
-      frequency_range_hz: frequencies of the random references (Hz).
+      stiffness_spread: per-trial sponge stiffness variation, relative (dimensionless; 0: the
+        nominal sponge; scales drawn in [1 - spread, 1 + spread]).
+      amplitude_range_m: (low, high) amplitudes of the random position references (m).
+      frequency_range_hz: (low, high) frequencies of the random references (Hz).
       chunk_trials: trials per jitted chunk.
+
+    Raises:
+      UsageError: a field out of range, naming it.
+
+    Examples:
+      >>> cfg = CollectConfig(n_trials=2, n_samples=400)
+      >>> cfg.plant, cfg.a_mps_per_n, cfg.amplitude_range_m  # -, m/s per N, m
+      ('axis', 0.0002, (0.001, 0.005))
+      >>> CollectConfig(plant="ur5")
+      Traceback (most recent call last):
+        ...
+      softforce.errors.UsageError: CollectConfig.plant must be 'axis' or 'mjx' (got 'ur5')
     """
 
     n_trials: int = 24
@@ -123,6 +136,9 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
       ``fault`` (`softforce.sensors.FAULT_*` bits per sample), ``z_ref`` (m), ``family``
       (index into `FAMILIES`), ``stiffness_scale``, ``status``, and ``faults`` (the injected
       `FaultParams` as a dict, or None).
+
+    The module docstring's example runs a tiny collection (its jit compile takes seconds, so it is
+    not repeated here).
     """
     plant = make_plant(cfg.plant)
     base = plant.default_params()
@@ -173,7 +189,31 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
 
 
 def write_collected(out_dir, logs: dict, cfg: CollectConfig) -> Path:
-    """Write ``logs.csv`` (one file, a ``trial`` column) and its JSON sidecar; returns the CSV path."""
+    """Write ``logs.csv`` (one file, a ``trial`` column) and its JSON sidecar; returns the CSV path.
+
+    Args:
+      out_dir: output folder (created if missing).
+      logs: what `collect` returns (``t`` in s, ``z`` in m, ``fz`` in N, ``vz_cmd`` in m/s, shape
+        (n_trials, n_samples)).
+      cfg: the `CollectConfig` the logs were collected with (recorded in the sidecar).
+
+    Returns:
+      The path of ``logs.csv``; `softforce.data.read_log` reads it back.
+
+    Examples:
+      >>> import tempfile
+      >>> import numpy as np
+      >>> cfg = CollectConfig(n_trials=1, n_samples=100)
+      >>> n = cfg.n_samples
+      >>> logs = {"t": np.arange(n)[None] / 125.0, "z": np.zeros((1, n)), "fz": np.zeros((1, n)),
+      ...         "vz_cmd": np.zeros((1, n)), "contact_lost": np.zeros((1, n), bool), "family": np.array([0]),
+      ...         "stiffness_scale": np.ones(1), "status": np.zeros(1, int)}  # a stand-in for collect(cfg)
+      >>> tmp = tempfile.TemporaryDirectory()
+      >>> path = write_collected(tmp.name, logs, cfg)
+      >>> path.name, sorted(p.name for p in path.parent.iterdir())
+      ('logs.csv', ['logs.csv', 'logs.csv.json'])
+      >>> tmp.cleanup()
+    """
     from . import __version__
     from .data import write_log
 
@@ -218,7 +258,19 @@ def to_dict_params(tree) -> dict:
 
 
 def add_arguments(p) -> None:
-    """The ``softforce collect`` options; those that set a `CollectConfig` field have its name as dest."""
+    """The ``softforce collect`` options; those that set a `CollectConfig` field have its name as dest.
+
+    Args:
+      p: an `argparse.ArgumentParser` (or subparser) to add them to.
+
+    Examples:
+      >>> import argparse
+      >>> parser = argparse.ArgumentParser()
+      >>> add_arguments(parser)
+      >>> args = parser.parse_args(["--out", "run", "--trials", "4"])
+      >>> args.out, args.n_trials
+      ('run', 4)
+    """
     d = CollectConfig()
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (logs.csv and its sidecar, tracking.png, hysteresis.png, config.json, manifest.json)")
     p.add_argument("--trials", dest="n_trials", type=int, default=d.n_trials, metavar="N", help="number of trials (rollouts), 1..100000")
@@ -231,7 +283,19 @@ def add_arguments(p) -> None:
 
 
 def config_from_args(args) -> CollectConfig:
-    """The `CollectConfig` of parsed arguments (`softforce.config.from_args`)."""
+    """The `CollectConfig` of parsed arguments (`softforce.config.from_args`).
+
+    Args:
+      args: the `argparse.Namespace` of a parser set up by `add_arguments`.
+
+    Examples:
+      >>> import argparse
+      >>> parser = argparse.ArgumentParser()
+      >>> add_arguments(parser)
+      >>> cfg = config_from_args(parser.parse_args(["--out", "run", "--trials", "4", "--stiffness-spread", "0.2"]))
+      >>> cfg.n_trials, cfg.stiffness_spread, cfg.n_samples
+      (4, 0.2, 3300)
+    """
     return from_args(CollectConfig, args)
 
 
@@ -245,7 +309,7 @@ def plot_collected(out: Path, logs: dict, csv_path: Path) -> None:
 
     Args:
       out: output folder.
-      logs: what `collect` returns.
+      logs: what `collect` returns (positions in m, forces in N; plotted in mm and N).
       csv_path: the ``logs.csv`` `write_collected` wrote (its sidecar gives the preload depth).
     """
     import json
@@ -268,6 +332,17 @@ def plot_collected(out: Path, logs: dict, csv_path: Path) -> None:
 
 
 def main(args) -> int:
+    """``softforce collect``: run `collect` and write its outputs into ``args.out``.
+
+    The outputs: ``logs.csv`` with its sidecar, ``tracking.png``, ``hysteresis.png``, ``config.json``
+    and ``manifest.json``. No example: a collection at the study's scale takes a while.
+
+    Args:
+      args: the `argparse.Namespace` of a parser set up by `add_arguments`.
+
+    Returns:
+      The exit status, 0.
+    """
     cfg = config_from_args(args)
     out = Path(args.out)
     with OutputLock(out):
