@@ -75,12 +75,27 @@ def cpu_compiler_options() -> dict:
     """XLA compiler options for MJX work: the CPU ones when the default backend is the CPU, else {}.
 
     Use as ``jax.jit(fn, compiler_options=cpu_compiler_options())`` (or `fast_jit`).
+
+    Examples:
+      >>> opts = cpu_compiler_options()
+      >>> opts == ({"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {})
+      True
     """
     return dict(_CPU_OPTIONS) if jax.default_backend() == "cpu" else {}
 
 
 def fast_jit(fn, **kwargs):
-    """`jax.jit` with `cpu_compiler_options` (a no-op difference off the CPU)."""
+    """`jax.jit` with `cpu_compiler_options` (a no-op difference off the CPU).
+
+    Args:
+      fn: the function to compile.
+      **kwargs: further `jax.jit` arguments (``static_argnums``, ``donate_argnums``, ...).
+
+    Examples:
+      >>> double = fast_jit(lambda x: 2.0 * x)
+      >>> float(double(3.0))
+      6.0
+    """
     return jax.jit(fn, compiler_options=cpu_compiler_options(), **kwargs)
 
 
@@ -143,6 +158,18 @@ class MJXPlant(Plant):
       mj_model: the `mujoco.MjModel` (C engine), for reference runs.
       model: the `mjx.Model`, shared by every environment.
       home_tip_z_m: world z of the tool tip at the home keyframe (m).
+
+    Examples:
+      Building the plant loads the MJCF and puts the model on the device; nothing compiles yet
+      (the module example steps it):
+
+      >>> plant = MJXPlant(hold_gain_pos_per_s=2.0)
+      >>> plant.name, plant.model.nv, plant.hold_gain_pos_per_s
+      ('mjx', 6, 2.0)
+      >>> MJXPlant(impl="warp")
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: MJXPlant impl must be 'jax' (got 'warp'); allowed: 'jax'
     """
 
     name = "mjx"
@@ -284,6 +311,17 @@ def identification_inputs(dt_s: float):
     Three runs of 1.2 s from rest with no force: (a) velocity steps +10, 0, -10, 0 mm/s of 0.3 s each;
     (b) the same with a constant 15 N push switched on at t = 0; (c) zero velocity and force steps
     0 -> 15 -> 5 -> 20 N. Shapes (3, n).
+
+    Args:
+      dt_s: the physics substep (s).
+
+    Returns:
+      ``(v_mps, force_n)``: tool speed (m/s, positive presses) and external force (N), each (3, n).
+
+    Examples:
+      >>> v, f = identification_inputs(0.002)
+      >>> v.shape, float(v.max()), float(f.max())
+      ((3, 600), 0.01, 20.0)
     """
     n = int(round(0.3 / dt_s))
     v = np.concatenate([np.full(n, 0.01), np.zeros(n), np.full(n, -0.01), np.zeros(n)])
@@ -451,6 +489,15 @@ def c_reference_rollout(plant: "MJXPlant", params: PlantParams, v_applied_mps, *
 
     Returns:
       dict of numpy arrays (T,): ``depth_m`` after each control period, ``force_n`` of its last substep.
+
+    Examples:
+      >>> plant = MJXPlant()
+      >>> held = c_reference_rollout(plant, plant.default_params(), np.zeros(4))
+      >>> held["force_n"].round(1).tolist(), held["depth_m"].round(4).tolist()  # zero command: the preload held
+      ([7.8, 7.8, 7.8, 7.8], [0.006, 0.006, 0.006, 0.006])
+      >>> pressed = c_reference_rollout(plant, plant.default_params(), np.full(4, 0.01))  # 10 mm/s down
+      >>> bool(np.all(np.diff(pressed["force_n"]) > 0))
+      True
     """
     m = plant.mj_model
     d = mujoco.MjData(m)
