@@ -32,9 +32,20 @@ def train_population(n_agents: int = 1000, *, shape: str = "sinusoid", n_train: 
                      seed: int = 0, plant=None) -> dict:
     """Train `n_agents` actor-critics with random hyperparameters (`AC_RANGES`) and seeds, one jit.
 
+    Args:
+      n_agents: number of agents (hyperparameter draws, each with its own seed).
+      shape: force reference, ``"sinusoid"`` or ``"step"`` (the study's, old sponge).
+      n_train: training episodes before the scored one.
+      n_samples: samples per episode at 125 Hz (3300 = 26.4 s in the study).
+      seed: seed of the hyperparameter draw and the agents' keys.
+      plant: the plant (default: `AxisPlant`).
+
     Returns:
-      dict of numpy arrays: each hyperparameter, ``final_mse`` (N^2, the scored episode),
-      ``failed`` (a health flag or protective stop in any episode).
+      dict of numpy arrays of shape (n_agents,): each hyperparameter, ``final_mse`` (N^2, the
+      scored episode), ``failed`` (a health flag or protective stop in any episode).
+
+    The module docstring's example trains a tiny population (its jit compile takes seconds, so
+    it is not repeated here).
     """
     check_range("n_agents", n_agents, 1, 10**7)
     check_range("n_train", n_train, 0, 100)
@@ -57,7 +68,28 @@ def train_population(n_agents: int = 1000, *, shape: str = "sinusoid", n_train: 
 
 
 def sensitivity(pop: dict) -> list[dict]:
-    """Per hyperparameter: Spearman rho with the final MSE, and the median MSE in each quartile of it."""
+    """Per hyperparameter: Spearman rho with the final MSE, and the median MSE in each quartile of it.
+
+    Failed agents are left out of the correlation and the medians.
+
+    Args:
+      pop: what `train_population` returns.
+
+    Returns:
+      One dict per hyperparameter of `AC_RANGES`: ``hyperparameter``, ``spearman_rho``,
+      ``median_mse_by_quartile`` (N^2, 4 values, NaN for a quartile without a healthy agent)
+      and ``failed_fraction_by_quartile`` (4 fractions).
+
+    Examples:
+      >>> import numpy as np
+      >>> from softforce.reproduce import ac_candidates
+      >>> pop = ac_candidates(40, seed=0)
+      >>> pop["final_mse"] = 1.0 + pop["lam"]  # N^2; a stand-in for train_population's
+      >>> pop["failed"] = np.zeros(40, bool)
+      >>> row = next(r for r in sensitivity(pop) if r["hyperparameter"] == "lam")
+      >>> round(row["spearman_rho"], 3), row["failed_fraction_by_quartile"]
+      (1.0, [0.0, 0.0, 0.0, 0.0])
+    """
     rows = []
     mse = np.where(pop["failed"], np.nan, pop["final_mse"])
     ok = np.isfinite(mse)
