@@ -43,6 +43,17 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         raise
 
 
+def atomic_write_npz(path: str | os.PathLike, arrays: dict, *, compressed: bool = False) -> None:
+    """Atomically write numpy `arrays` as an ``.npz`` (``np.savez``, or ``np.savez_compressed``)."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Atomically write a UTF-8 text file."""
     atomic_write_bytes(path, text.encode("utf-8"))

@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
-import io
 import json
 import os
 import subprocess
@@ -53,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from . import trajectories as tr
-from ._io import atomic_savefig, atomic_write_bytes, atomic_write_json, write_manifest
+from ._io import atomic_savefig, atomic_write_json, atomic_write_npz, write_manifest
 from .errors import SoftforceError, UsageError, check_range
 
 __all__ = [
@@ -266,10 +265,9 @@ class RenderTrace:
 
     def save(self, path) -> None:
         """Write the trace as ``.npz`` (atomically); `load_trace` reads it back."""
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **{k: getattr(self, k) for k in _TRACE_ARRAYS},
-                            preload_depth_m=np.float64(self.preload_depth_m), title=np.str_(self.title))
-        atomic_write_bytes(path, buf.getvalue())
+        atomic_write_npz(path, {**{k: getattr(self, k) for k in _TRACE_ARRAYS},
+                                "preload_depth_m": np.float64(self.preload_depth_m), "title": np.str_(self.title)},
+                         compressed=True)
 
 
 def load_trace(path) -> RenderTrace:

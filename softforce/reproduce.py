@@ -30,7 +30,7 @@ import numpy as np
 
 from . import metrics as metrics_lib
 from . import trajectories as tr
-from ._io import OutputLock, atomic_write_json, atomic_write_text, write_manifest
+from ._io import OutputLock, atomic_write_json, atomic_write_npz, atomic_write_text, write_manifest
 from .config import check_fields, from_args, to_dict
 from .control import (
     ActorCriticController,
@@ -493,13 +493,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
             arrays[f"{tag}|force"] = np.asarray(trace.force_n[i])
             arrays[f"{tag}|ref"] = np.asarray(trace.force_ref_n[i])
             arrays[f"{tag}|v"] = np.asarray(trace.v_cmd_mps[i])
-        import io
-
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **arrays)
-        from ._io import atomic_write_bytes
-
-        atomic_write_bytes(traces_path, buf.getvalue())
+        atomic_write_npz(traces_path, arrays, compressed=True)
         finish("evaluate", res)
     res = stages.load("evaluate")
 
@@ -642,22 +636,40 @@ def _plots(out: Path, r, traces) -> None:
             with atomic_savefig(out / f"tracking_{shape}_{which}.png") as tmp:
                 fig.savefig(tmp, dpi=90)
             plt.close(fig)
+    summary_plot(r, out / "summary.png")
+
+
+def summary_plot(r, path, title: str | None = None) -> None:
+    """The summary bar chart of a results dict: sinusoid MSE (N^2) and mean step transition (samples).
+
+    Args:
+      r: the results dict `reproduce` returns (or its ``results.json``).
+      path: the PNG to write (atomically).
+      title: figure title; default names the plant and the number of seeds.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._io import atomic_savefig
+
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     x = np.arange(len(CONTROLLERS))
     for j, which in enumerate(("old", "new")):
         axes[0].bar(x + 0.4 * j, [r["sinusoid"][which][c]["mse"] for c in CONTROLLERS], 0.4,
-                    yerr=[r["sinusoid"][which][c]["mse_std"] for c in CONTROLLERS], label=which)
+                    yerr=[r["sinusoid"][which][c]["mse_std"] for c in CONTROLLERS], label=f"{which} reference")
         axes[1].bar(x + 0.4 * j, [r["step"][which][c]["transition_mean"] for c in CONTROLLERS], 0.4,
-                    yerr=[r["step"][which][c]["transition_mean_std"] for c in CONTROLLERS], label=which)
-    for ax, title, yl in ((axes[0], "Sinusoid", "force MSE (N^2)"), (axes[1], "Step", "mean transition (samples)")):
+                    yerr=[r["step"][which][c]["transition_mean_std"] for c in CONTROLLERS], label=f"{which} reference")
+    for ax, name, ylabel in ((axes[0], "Sinusoid", "force MSE (N^2)"), (axes[1], "Step", "mean transition (samples)")):
         ax.set_xticks(x + 0.2, CONTROLLERS)
-        ax.set_title(title)
-        ax.set_ylabel(yl)
+        ax.set_title(name)
+        ax.set_ylabel(ylabel)
         ax.set_yscale("log")
         ax.legend()
-    fig.suptitle(f"softforce reproduction ({r['plant']} plant, {r['seeds']} seeds)")
+    fig.suptitle(title or f"softforce reproduction ({r['plant']} plant, {r['seeds']} seeds)")
     fig.tight_layout()
-    with atomic_savefig(out / "summary.png") as tmp:
+    with atomic_savefig(path) as tmp:
         fig.savefig(tmp, dpi=90)
     plt.close(fig)
 

@@ -77,7 +77,7 @@ import numpy as np
 
 from . import metrics as metrics_lib
 from . import trajectories as tr
-from ._io import OutputLock, atomic_savefig, atomic_write_bytes, atomic_write_json, atomic_write_text, write_manifest
+from ._io import OutputLock, atomic_savefig, atomic_write_json, atomic_write_npz, atomic_write_text, write_manifest
 from .config import check_fields, to_dict
 from .contact import HystereticSponge, scaled_sponge
 from .control import (
@@ -601,12 +601,6 @@ def _chunk_path(out: Path, name: str, i: int) -> Path:
     return out / "chunks" / f"{_slug(name)}_{i:05d}.npz"
 
 
-def _save_npz(path: Path, arrays: dict) -> None:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def _load_chunk(path: Path, n: int):
     try:
         with np.load(path) as z:
@@ -645,7 +639,7 @@ def _ac_stage(out: Path, cfg: RobustnessConfig, gains: dict, plant, n_train: int
     t0 = time.time()
     keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(eval_keys(cfg.seed, np.arange(cfg.n_seeds)))
     state = {s: train_ac_nominal(plant, s, _ac_hyper(s, gains["ac"]), n_train, keys, cfg.n_steps) for s in cfg.shapes}
-    _save_npz(path, {f"{s}|{k}": v for s, d in state.items() for k, v in d.items()})
+    atomic_write_npz(path, {f"{s}|{k}": v for s, d in state.items() for k, v in d.items()})
     failed = {s: int((d["status"] != 0).sum()) for s, d in state.items()}
     log(f"[ac_train] {n_train} nominal episodes x {cfg.n_seeds} seeds per shape in {time.time() - t0:.1f} s "
         f"(training runs with a failed episode: {failed})")
@@ -708,7 +702,7 @@ def run_robustness(out_dir, cfg: RobustnessConfig = RobustnessConfig(), *, gains
                  ff if kind == "fixed" else None)
         metrics = {k: np.asarray(v)[:n] for k, v in res.items()}
         metrics["train_status"] = _row_train_status(name, cfg, rows, ac_state)[:n]
-        _save_npz(_chunk_path(out, name, i), metrics)
+        atomic_write_npz(_chunk_path(out, name, i), metrics)
         bar.update(1)
     bar.close()
     table = _assemble(out, cfg, n_points, n_chunks, per_chunk)

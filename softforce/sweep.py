@@ -56,7 +56,7 @@ import numpy as np
 
 from . import metrics as metrics_lib
 from . import trajectories as tr
-from ._io import OutputLock, atomic_savefig, atomic_write_bytes, atomic_write_json, atomic_write_text, write_manifest
+from ._io import OutputLock, atomic_savefig, atomic_write_json, atomic_write_npz, atomic_write_text, write_manifest
 from .config import check_fields, from_args, to_dict
 from .contact import scaled_sponge as _scaled_sponge  # the sponge scales (moved to contact; the old name stays for importers)
 from .control import PController, PIController, PIParams, PParams
@@ -373,9 +373,8 @@ def _chunk_path(out: Path, i: int) -> Path:
 
 
 def _save_chunk(path: Path, metrics: dict[str, np.ndarray]) -> None:
-    buf = io.BytesIO()
-    np.savez(buf, **metrics)
-    atomic_write_bytes(path, buf.getvalue())
+    """Write one chunk's metrics (the one place chunks are saved, where tests/test_resume.py interrupts)."""
+    atomic_write_npz(path, metrics)
 
 
 def _load_chunk(path: Path, n: int):

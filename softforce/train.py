@@ -31,7 +31,6 @@ import argparse
 import dataclasses
 import functools
 import hashlib
-import io
 import json
 import os
 import sys
@@ -87,9 +86,7 @@ def _save_state(path: Path, state, history: dict, fingerprint: str) -> None:
     for k in HISTORY_KEYS:
         arrays[f"history_{k}"] = np.asarray(history[k], np.float32)
     arrays["meta"] = np.array(json.dumps({"format": STATE_FORMAT, "fingerprint": fingerprint, "n_leaves": len(leaves)}))
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    _io.atomic_write_bytes(path, buf.getvalue())
+    _io.atomic_write_npz(path, arrays)
 
 
 def _load_state(path: Path, template, fingerprint: str):

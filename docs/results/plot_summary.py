@@ -7,36 +7,13 @@ The same bar chart as the ``summary.png`` that ``softforce reproduce`` writes; r
 import json
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-import numpy as np
-
-from softforce.reproduce import CONTROLLERS
+from softforce.reproduce import summary_plot
 
 HERE = Path(__file__).parent
 
 
 def plot(results_json: Path, out_png: Path, title: str) -> None:
-    r = json.loads(results_json.read_text())
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    x = np.arange(len(CONTROLLERS))
-    for j, which in enumerate(("old", "new")):
-        axes[0].bar(x + 0.4 * j, [r["sinusoid"][which][c]["mse"] for c in CONTROLLERS], 0.4,
-                    yerr=[r["sinusoid"][which][c]["mse_std"] for c in CONTROLLERS], label=f"{which} reference")
-        axes[1].bar(x + 0.4 * j, [r["step"][which][c]["transition_mean"] for c in CONTROLLERS], 0.4,
-                    yerr=[r["step"][which][c]["transition_mean_std"] for c in CONTROLLERS], label=f"{which} reference")
-    for ax, name, ylabel in ((axes[0], "Sinusoid", "force MSE (N^2)"), (axes[1], "Step", "mean transition (samples)")):
-        ax.set_xticks(x + 0.2, CONTROLLERS)
-        ax.set_title(name)
-        ax.set_ylabel(ylabel)
-        ax.set_yscale("log")
-        ax.legend()
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(out_png, dpi=90)
-    plt.close(fig)
+    summary_plot(json.loads(results_json.read_text()), out_png, title)
 
 
 if __name__ == "__main__":
