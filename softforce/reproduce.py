@@ -40,7 +40,7 @@ from .control import (
 )
 from .errors import UsageError, check_range
 from .plants import make_plant
-from .rollout import rollout, rollout_trials
+from .rollout import batch_axes, rollout_batch, rollout_trials_batch
 
 __all__ = ["ReproduceConfig", "SCALES", "reproduce", "add_arguments", "config_from_args", "main", "CONTROLLERS"]
 
@@ -230,6 +230,21 @@ def _rollout_scores(trace, status, onsets):
     }
 
 
+def _per_env(tree, n_seeds):
+    """Case-major arrays (C, ...) -> one row per environment (C * S, ...), each case repeated per seed."""
+    return jax.tree_util.tree_map(lambda a: jnp.repeat(a, n_seeds, axis=0), tree)
+
+
+def _env_keys(keys, n_cases):
+    """Seed keys (S,) -> (C * S,): case c, seed s at row c * S + s."""
+    return keys[jnp.tile(jnp.arange(keys.shape[0]), n_cases)]
+
+
+def _by_case(tree, n_cases):
+    """(C * S, ...) -> (C, S, ...)."""
+    return jax.tree_util.tree_map(lambda a: a.reshape((n_cases, -1) + a.shape[1:]), tree)
+
+
 def _first_seed(trace, keep_trace):
     return jax.tree_util.tree_map(lambda x: x[:, 0], trace) if keep_trace else None
 
@@ -238,23 +253,22 @@ def _first_seed(trace, keep_trace):
 def _fixed_cases_fn(plant, keep_trace: bool, shared: bool = False):
     """Fixed-gain rollouts of cases (C,) that each have their own gains, feedforward weight and reference.
 
-    With `shared`, the feedforward weight and the reference are one for all cases (a search): on
-    a GPU a search over a shared reference runs several times faster than over per-case copies.
+    With `shared`, the feedforward weight and the reference are one for all cases (a search). All
+    C x S environments run as one `rollout_batch` (the vmap inside the time scan: fast to trace on MJX).
     """
     ctrl = FeedforwardPIController()
     pp = plant.default_params()
     onsets = tr.study_step_onsets()
 
-    def one(kp_, ki_, ffw, ref, ff, key):
-        params = FeedforwardParams(kp_mps_per_n=kp_, ki_mps_per_ns=ki_, neural=ff["neural"], filter=ff["filter"], ff_scale=ffw)
-        out = rollout(plant, pp, ctrl, params, key, force_ref=ref)
-        return out.trace, _rollout_scores(out.trace, out.status, onsets)
-
     def cases(kp, ki, ffw, refs, ff, keys):
-        outer = (0, 0, None, None, None, None) if shared else (0, 0, 0, 0, None, None)
-        f = jax.vmap(jax.vmap(one, in_axes=(None,) * 5 + (0,)), in_axes=outer)
-        trace, scores = f(kp, ki, ffw, refs, ff, keys)
-        return scores, _first_seed(trace, keep_trace)
+        n_cases, n_seeds = kp.shape[0], keys.shape[0]
+        batched = ("kp_mps_per_n", "ki_mps_per_ns") + (() if shared else ("ff_scale",))
+        params = FeedforwardParams(kp_mps_per_n=kp, ki_mps_per_ns=ki, neural=ff["neural"], filter=ff["filter"], ff_scale=ffw)
+        params = dataclasses.replace(params, **{n: _per_env(getattr(params, n), n_seeds) for n in batched})
+        out = rollout_batch(plant, pp, ctrl, params, _env_keys(keys, n_cases), in_axes=(None, batch_axes(params, *batched)),
+                            force_ref=refs if shared else _per_env(refs, n_seeds))
+        scores = jax.vmap(_rollout_scores, in_axes=(0, 0, None))(out.trace, out.status, onsets)
+        return _by_case(scores, n_cases), _first_seed(_by_case(out.trace, n_cases), keep_trace)
 
     return _jit(cases)
 
@@ -263,24 +277,30 @@ def _fixed_cases_fn(plant, keep_trace: bool, shared: bool = False):
 def _ac_cases_fn(plant, n_train: int, keep_trace: bool, shared: bool = False):
     """Actor-critic cases (C,), each with its hyperparameters, training and evaluation references.
 
-    With `shared`, the training and evaluation references are one for all cases (a search).
+    With `shared`, the training and evaluation references are one for all cases (a search). All
+    C x S environments run as one `rollout_trials_batch`.
     """
     ctrl = ActorCriticController()
     pp = plant.default_params()
     onsets = tr.study_step_onsets()
 
-    def one(c, train_ref, eval_ref, key):
-        refs = jax.tree_util.tree_map(lambda a, b: jnp.stack([a] * n_train + [b]), train_ref, eval_ref)
-        out = rollout_trials(plant, pp, ctrl, _ac_params(None, c), key, force_refs=refs)
-        last = jax.tree_util.tree_map(lambda x: x[-1], out.trace)
-        return last, _rollout_scores(last, jnp.bitwise_or.reduce(out.status), onsets)
-
     def cases(c, train_refs, eval_refs, keys):
-        outer = (0, None, None, None) if shared else (0, 0, 0, None)
-        trace, scores = jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0)), in_axes=outer)(c, train_refs, eval_refs, keys)
-        return scores, _first_seed(trace, keep_trace)
+        n_cases, n_seeds = next(iter(c.values())).shape[0], keys.shape[0]
+        params = _ac_params(None, _per_env(c, n_seeds))
+        lead = 0 if shared else 1
+        refs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([jnp.stack([a] * n_train, axis=lead), jnp.expand_dims(b, lead)], axis=lead),
+                                      train_refs, eval_refs)
+        out = rollout_trials_batch(plant, pp, ctrl, params, _env_keys(keys, n_cases),
+                                   in_axes=(None, batch_axes(params, *_AC_BATCHED)),
+                                   force_refs=refs if shared else _per_env(refs, n_seeds))
+        last = jax.tree_util.tree_map(lambda x: x[:, -1], out.trace)
+        scores = jax.vmap(_rollout_scores, in_axes=(0, 0, None))(last, jnp.bitwise_or.reduce(out.status, axis=1), onsets)
+        return _by_case(scores, n_cases), _first_seed(_by_case(last, n_cases), keep_trace)
 
     return _jit(cases)
+
+
+_AC_BATCHED = ("actor_lr", "critic_lr", "lam", "explore_var", "explore_var_init", "q11", "q22", "r")
 
 
 def _stack_refs(refs):

@@ -34,7 +34,8 @@ from flax import struct
 from .control import ControlInput, Controller
 from .plants.base import STATUS_PROTECTIVE_STOP, Plant, PlantParams
 
-__all__ = ["SafetyLimits", "Trace", "RolloutResult", "Failure", "rollout", "rollout_trials", "failures"]
+__all__ = ["SafetyLimits", "Trace", "RolloutResult", "Failure", "rollout", "rollout_batch", "batch_axes", "rollout_trials",
+           "rollout_trials_batch", "failures"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +125,84 @@ def _ref_arrays(ref, n):
     return jnp.asarray(ref.value, float), jnp.asarray(ref.rate, float)
 
 
+def _lift(fn, axes):
+    """`fn` itself for one environment (axes None), else `jax.vmap(fn, in_axes=axes)`."""
+    return fn if axes is None else jax.vmap(fn, in_axes=axes)
+
+
+def _split(n):
+    return lambda k: tuple(jax.random.split(k, n))
+
+
+def _loop(plant, plant_params, controller, ctrl_params, key, xs, safety, plant_state, ctrl_state, axes):
+    """One trial. axes None: one environment, xs leaves (T,). Otherwise axes = (plant_params axes,
+    ctrl_params axes, xs axes): key (B,), xs leaves (T,) shared or (T, B), and the vmap is applied to
+    one sample of the loop inside the time scan."""
+    pp_ax, cp_ax, xs_ax = (None, None, None) if axes is None else axes
+    bat = (lambda *a: None) if axes is None else (lambda *a: a)
+    k_plant, k_ctrl = _lift(_split(2), bat(0))(key)
+    if plant_state is None:
+        plant_state = _lift(plant.reset, bat(pp_ax, 0))(plant_params, k_plant)
+    if ctrl_state is None:
+        ctrl_state = _lift(controller.init, bat(cp_ax, 0))(ctrl_params, k_ctrl)
+
+    def sample(pp, cp, carry, x):
+        pstate, cstate, force_n, z_m, fault, stopped, stop_step = carry
+        fr, zr, zrr = x
+        t = pstate.step
+        inp = ControlInput(force_n=force_n, z_m=z_m, force_ref_n=fr, z_ref_m=zr, z_ref_rate_mps=zrr, step=t, active=~stopped)
+        cstate, v = controller.step(cp, cstate, inp)
+        v = jnp.clip(v, -safety.max_speed_mps, safety.max_speed_mps)
+        v = jnp.where(stopped, 0.0, v)
+        pstate, obs = plant.step(pp, pstate, v)  # flags a non-finite v
+        v = jnp.where(jnp.isfinite(v), v, 0.0)
+        trip = (~stopped) & (jnp.abs(obs.force_n) > safety.max_force_n)
+        stop_step = jnp.where(trip, t, stop_step)
+        rec = Trace(
+            force_n=force_n,
+            force_ref_n=fr,
+            z_m=z_m,
+            z_ref_m=zr,
+            v_cmd_mps=v,
+            force_true_n=obs.force_true_n,
+            depth_m=obs.depth_m,
+            surface_m=obs.surface_m,
+            contact=obs.contact,
+            stopped=stopped,
+            status=obs.status,
+            fault=fault,
+        )
+        return (pstate, cstate, obs.force_n, obs.z_m, obs.fault, stopped | trip, stop_step), rec
+
+    def start(pstate, cstate):
+        zero = jnp.zeros(())
+        return (pstate, cstate, zero, zero, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.full((), -1, jnp.int32))
+
+    one_sample = _lift(sample, bat(pp_ax, cp_ax, 0, xs_ax))
+    init = _lift(start, bat(0, 0))(plant_state, ctrl_state)
+    (pstate, cstate, _, _, _, stopped, stop_step), trace = jax.lax.scan(
+        lambda c, x: one_sample(plant_params, ctrl_params, c, x), init, xs)
+    if axes is not None:
+        trace = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), trace)  # (T, B) -> (B, T)
+    status = pstate.status | jnp.where(stopped, STATUS_PROTECTIVE_STOP, 0).astype(jnp.int32)
+    return RolloutResult(
+        trace=trace,
+        plant_state=pstate,
+        ctrl_state=cstate,
+        status=status,
+        first_bad_step=pstate.first_bad_step,
+        stop_step=stop_step,
+    )
+
+
+def _n_steps(refs, n_steps, axis=-1):
+    if n_steps is None:
+        if not refs:
+            raise ValueError("rollout needs n_steps or a reference")
+        n_steps = int(jnp.shape(refs[0].value)[axis])
+    return n_steps
+
+
 def rollout(
     plant: Plant,
     plant_params: PlantParams,
@@ -157,54 +236,146 @@ def rollout(
       `RolloutResult`.
 
     The module docstring's example runs one jitted trial (a tiny one still costs seconds of XLA compile,
-    so it is not repeated here).
+    so it is not repeated here). For large batches on the MJX plant, `rollout_batch` gives the same
+    result as a `jax.vmap` of this function and traces several times faster.
     """
-    refs = [r for r in (force_ref, position_ref) if r is not None]
-    if n_steps is None:
-        if not refs:
-            raise ValueError("rollout needs n_steps or a reference")
-        n_steps = int(jnp.shape(refs[0].value)[-1])
+    n_steps = _n_steps([r for r in (force_ref, position_ref) if r is not None], n_steps)
     f_ref, _ = _ref_arrays(force_ref, n_steps)
-    z_ref, z_ref_rate = _ref_arrays(position_ref, n_steps)
-    k_plant, k_ctrl = jax.random.split(key)
-    if plant_state is None:
-        plant_state = plant.reset(plant_params, k_plant)
-    if ctrl_state is None:
-        ctrl_state = controller.init(ctrl_params, k_ctrl)
+    xs = (f_ref, *_ref_arrays(position_ref, n_steps))
+    return _loop(plant, plant_params, controller, ctrl_params, key, xs, safety, plant_state, ctrl_state, None)
 
-    def body(carry, xs):
-        pstate, cstate, force_n, z_m, fault, stopped, stop_step = carry
-        fr, zr, zrr = xs
-        t = pstate.step
-        inp = ControlInput(force_n=force_n, z_m=z_m, force_ref_n=fr, z_ref_m=zr, z_ref_rate_mps=zrr, step=t, active=~stopped)
-        cstate, v = controller.step(ctrl_params, cstate, inp)
-        v = jnp.clip(v, -safety.max_speed_mps, safety.max_speed_mps)
-        v = jnp.where(stopped, 0.0, v)
-        pstate, obs = plant.step(plant_params, pstate, v)  # flags a non-finite v
-        v = jnp.where(jnp.isfinite(v), v, 0.0)
-        trip = (~stopped) & (jnp.abs(obs.force_n) > safety.max_force_n)
-        stop_step = jnp.where(trip, t, stop_step)
-        rec = Trace(
-            force_n=force_n,
-            force_ref_n=fr,
-            z_m=z_m,
-            z_ref_m=zr,
-            v_cmd_mps=v,
-            force_true_n=obs.force_true_n,
-            depth_m=obs.depth_m,
-            surface_m=obs.surface_m,
-            contact=obs.contact,
-            stopped=stopped,
-            status=obs.status,
-            fault=fault,
-        )
-        return (pstate, cstate, obs.force_n, obs.z_m, obs.fault, stopped | trip, stop_step), rec
 
-    zero = jnp.zeros(())
-    no_fault = jnp.zeros((), jnp.int32)
-    init = (plant_state, ctrl_state, zero, zero, no_fault, jnp.zeros((), bool), jnp.full((), -1, jnp.int32))
-    (pstate, cstate, _, _, _, stopped, stop_step), trace = jax.lax.scan(body, init, (f_ref, z_ref, z_ref_rate))
-    status = pstate.status | jnp.where(stopped, STATUS_PROTECTIVE_STOP, 0).astype(jnp.int32)
+def _batched_xs(refs, n_steps, batch):
+    """Scan inputs of a batch: each reference shared (T,) or per environment (B, T) -> (T, B), with its vmap axis."""
+    xs, axes = [], []
+    for i, ref in enumerate(refs):
+        arrs = _ref_arrays(ref, n_steps)[: 1 if i == 0 else 2]
+        for a in arrs:
+            per_env = a.ndim == 2
+            if per_env and a.shape[0] != batch:
+                raise ValueError(f"a per-environment reference has {a.shape[0]} rows for {batch} keys")
+            xs.append(jnp.swapaxes(a, 0, 1) if per_env else a)
+            axes.append(0 if per_env else None)
+    return tuple(xs), tuple(axes)
+
+
+def batch_axes(params, *batched: str):
+    """`in_axes` of a parameter dataclass for `rollout_batch`: 0 on the named fields, None elsewhere.
+
+    Args:
+      params: a parameter pytree dataclass (e.g. `softforce.control.PIParams`).
+      *batched: names of its fields that carry a leading batch axis.
+
+    Examples:
+      >>> from softforce.control import PIParams
+      >>> batch_axes(PIParams(1e-3, 1e-2), "kp_mps_per_n")
+      PIParams(kp_mps_per_n=0, ki_mps_per_ns=None)
+    """
+    names = {f.name for f in dataclasses.fields(params)}
+    unknown = sorted(set(batched) - names)
+    if unknown:
+        raise ValueError(f"{type(params).__name__} has no field {unknown[0]!r}; its fields are {sorted(names)}")
+    none = jax.tree_util.tree_map(lambda _: None, params)
+    return dataclasses.replace(none, **{n: 0 for n in batched})
+
+
+def rollout_batch(
+    plant: Plant,
+    plant_params: PlantParams,
+    controller: Controller,
+    ctrl_params,
+    keys,
+    *,
+    in_axes=(None, None),
+    force_ref=None,
+    position_ref=None,
+    n_steps: int | None = None,
+    safety: SafetyLimits = SafetyLimits(),
+    plant_state=None,
+    ctrl_state=None,
+) -> RolloutResult:
+    """A batch of trials, equal to ``jax.vmap(rollout)`` over `keys` and the batched arguments.
+
+    The vmap is applied to one sample of the loop inside the time scan, not to the scan, so JAX
+    traces and batches the plant step once; for the MJX plant this cuts tracing several times
+    against a vmapped `rollout` (no fixed-point search over the scan's carry).
+
+    Args:
+      plant, controller, safety: as in `rollout`.
+      plant_params: `PlantParams`, shared or with a leading batch axis (see `in_axes`).
+      ctrl_params: the controller's parameter pytree, shared or batched (see `in_axes`).
+      keys: PRNG keys, shape (B,): one environment each.
+      in_axes: vmap axes (0 or None, or a pytree prefix of them) of `plant_params` and `ctrl_params`.
+      force_ref, position_ref: a `Reference` shared by the batch (value shape (T,)) or one per
+        environment (value shape (B, T)), or None.
+      n_steps: samples (default: the references' length).
+      plant_state, ctrl_state: batched states (leading axis B) to continue from, or None.
+
+    Returns:
+      `RolloutResult` with a leading batch axis B (traces (B, T)).
+
+    Examples:
+      >>> import jax, jax.numpy as jnp
+      >>> from softforce.plants import AxisPlant
+      >>> from softforce.control import PIController, PIParams
+      >>> from softforce import trajectories
+      >>> plant, ref = AxisPlant(), trajectories.study_force_reference("step", "old")
+      >>> gains = PIParams(jnp.array([2e-4, 5e-4]), jnp.array([1e-3, 1e-3]))
+      >>> out = jax.jit(lambda k: rollout_batch(plant, plant.default_params(), PIController(), gains, k,
+      ...                                       in_axes=(None, 0), force_ref=ref, n_steps=50))(
+      ...     jax.random.split(jax.random.key(0), 2))
+      >>> out.trace.force_n.shape, out.status.shape
+      ((2, 50), (2,))
+    """
+    batch = int(jnp.shape(keys)[0])
+    refs = [r for r in (force_ref, position_ref) if r is not None]
+    n_steps = _n_steps(refs, n_steps)
+    xs, xs_ax = _batched_xs((force_ref, position_ref), n_steps, batch)
+    return _loop(plant, plant_params, controller, ctrl_params, keys, xs, safety, plant_state, ctrl_state,
+                 (in_axes[0], in_axes[1], xs_ax))
+
+
+def _trials(plant, plant_params, controller, ctrl_params, key, force_refs, position_refs, safety, in_axes):
+    refs = force_refs if force_refs is not None else position_refs
+    batched = in_axes is not None
+    n_trials = int(jnp.shape(refs.value)[1 if batched and refs.value.ndim == 3 else 0])
+    pp_ax, cp_ax = (None, None) if not batched else in_axes
+    bat = (lambda *a: None) if not batched else (lambda *a: a)
+    keys = _lift(lambda k: jax.random.split(k, n_trials + 1), bat(0))(key)
+    if batched:
+        keys = jnp.swapaxes(keys, 0, 1)  # (n_trials + 1, B)
+    k_plant, k_ctrl = _lift(_split(2), bat(0))(keys[0])
+    pstate = _lift(plant.reset, bat(pp_ax, 0))(plant_params, k_plant)
+    cstate = _lift(controller.init, bat(cp_ax, 0))(ctrl_params, k_ctrl)
+
+    def trial_major(ref):
+        if ref is None or not batched or ref.value.ndim == 2:
+            return ref
+        return jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), ref)  # (B, n, T) -> (n, B, T)
+
+    def one(carry, xs):
+        pstate, cstate, first = carry
+        k, fref, pref = xs
+        kp, kc, kr = _lift(_split(3), bat(0))(k)
+        rezero = _lift(plant.rezero, bat(pp_ax, 0, 0))
+        new_trial = _lift(controller.new_trial, bat(cp_ax, 0, 0))
+        pstate = jax.lax.cond(first, lambda s: s, lambda s: rezero(plant_params, s, kp), pstate)
+        cstate = jax.lax.cond(first, lambda s: s, lambda s: new_trial(ctrl_params, s, kc), cstate)
+        refs = [r for r in (fref, pref) if r is not None]
+        n_steps = _n_steps(refs, None)
+        if batched:
+            xs_t, xs_ax = _batched_xs((fref, pref), n_steps, int(jnp.shape(kr)[0]))
+            axes = (pp_ax, cp_ax, xs_ax)
+        else:
+            xs_t, axes = (_ref_arrays(fref, n_steps)[0], *_ref_arrays(pref, n_steps)), None
+        out = _loop(plant, plant_params, controller, ctrl_params, kr, xs_t, safety, pstate, cstate, axes)
+        return (out.plant_state, out.ctrl_state, jnp.zeros((), bool)), (out.trace, out.status, out.stop_step)
+
+    (pstate, cstate, _), (trace, status, stop_step) = jax.lax.scan(
+        one, (pstate, cstate, jnp.ones((), bool)), (keys[1:], trial_major(force_refs), trial_major(position_refs))
+    )
+    if batched:  # trial-major (n, B, ...) -> (B, n, ...)
+        trace, status, stop_step = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), (trace, status, stop_step))
     return RolloutResult(
         trace=trace,
         plant_state=pstate,
@@ -245,36 +416,34 @@ def rollout_trials(
     Returns:
       `RolloutResult` whose trace has shape (n_trials, T); states are the last trial's.
     """
-    refs = force_refs if force_refs is not None else position_refs
-    n_trials = int(jnp.shape(refs.value)[0])
-    keys = jax.random.split(key, n_trials + 1)
-    k_plant, k_ctrl = jax.random.split(keys[0])
-    pstate = plant.reset(plant_params, k_plant)
-    cstate = controller.init(ctrl_params, k_ctrl)
+    return _trials(plant, plant_params, controller, ctrl_params, key, force_refs, position_refs, safety, None)
 
-    def one(carry, xs):
-        pstate, cstate, first = carry
-        k, fref, pref = xs
-        kp, kc, kr = jax.random.split(k, 3)
-        pstate = jax.lax.cond(first, lambda s: s, lambda s: plant.rezero(plant_params, s, kp), pstate)
-        cstate = jax.lax.cond(first, lambda s: s, lambda s: controller.new_trial(ctrl_params, s, kc), cstate)
-        out = rollout(
-            plant, plant_params, controller, ctrl_params, kr,
-            force_ref=fref, position_ref=pref, safety=safety, plant_state=pstate, ctrl_state=cstate,
-        )
-        return (out.plant_state, out.ctrl_state, jnp.zeros((), bool)), (out.trace, out.status, out.stop_step)
 
-    (pstate, cstate, _), (trace, status, stop_step) = jax.lax.scan(
-        one, (pstate, cstate, jnp.ones((), bool)), (keys[1:], force_refs, position_refs)
-    )
-    return RolloutResult(
-        trace=trace,
-        plant_state=pstate,
-        ctrl_state=cstate,
-        status=status,
-        first_bad_step=pstate.first_bad_step,
-        stop_step=stop_step,
-    )
+def rollout_trials_batch(
+    plant: Plant,
+    plant_params: PlantParams,
+    controller: Controller,
+    ctrl_params,
+    keys,
+    *,
+    in_axes=(None, None),
+    force_refs=None,
+    position_refs=None,
+    safety: SafetyLimits = SafetyLimits(),
+) -> RolloutResult:
+    """A batch of back-to-back trial sequences, equal to ``jax.vmap(rollout_trials)`` (see `rollout_batch`).
+
+    Args:
+      plant, controller, safety: as in `rollout_trials`.
+      plant_params, ctrl_params, in_axes: as in `rollout_batch`.
+      keys: PRNG keys, shape (B,).
+      force_refs, position_refs: references with a trial axis, shared (value shape (n_trials, T)) or
+        one sequence per environment ((B, n_trials, T)), or None.
+
+    Returns:
+      `RolloutResult` with traces (B, n_trials, T), status and stop_step (B, n_trials), states (B, ...).
+    """
+    return _trials(plant, plant_params, controller, ctrl_params, keys, force_refs, position_refs, safety, tuple(in_axes))
 
 
 @dataclasses.dataclass(frozen=True)

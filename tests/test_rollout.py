@@ -77,3 +77,57 @@ def test_trials_back_to_back_carry_sponge_memory():
     # The second trial starts from the first one's end, re-zeroed: measured z near 0 but true depth carried over.
     assert abs(float(out.trace.z_m[1, 0])) < 1e-3
     assert float(out.trace.depth_m[1, 0]) == pytest.approx(float(out.trace.depth_m[0, -1]), abs=1e-4)
+
+
+def _close(a, b, rtol=1e-5, atol=1e-6):
+    for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b)):
+        assert np.shape(x) == np.shape(y), jax.tree_util.keystr(path)
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x, y = jax.random.key_data(x), jax.random.key_data(y)
+        np.testing.assert_allclose(np.asarray(x, float), np.asarray(y, float), rtol=rtol, atol=atol, err_msg=jax.tree_util.keystr(path))
+
+
+def test_rollout_batch_equals_vmapped_rollout():
+    """The batch-inside loop gives what jax.vmap of rollout gives (to float32 rounding): gains, sponge
+    parameters and references per environment, and a shared reference."""
+    from softforce.rollout import batch_axes, rollout_batch
+
+    keys = jax.random.split(jax.random.key(4), 3)
+    gains = PIParams(jnp.array([5e-4, 1e-3, 2e-3]), jnp.array([1e-2, 3e-2, 1e-3]))
+    pp = jax.tree_util.tree_map(
+        lambda a: jnp.stack([a, a * 1.2, a * 0.8]) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else jnp.stack([a] * 3), PARAMS)
+    refs = jax.tree_util.tree_map(lambda a: jnp.stack([a, 2 * a, -a]), REF)
+    ref_of = jax.vmap(lambda p, c, k, r: rollout(PLANT, p, PIController(), c, k, force_ref=r))
+    want = jax.jit(ref_of)(pp, gains, keys, refs)
+    got = jax.jit(lambda p, c, k, r: rollout_batch(PLANT, p, PIController(), c, k, in_axes=(0, 0), force_ref=r))(pp, gains, keys, refs)
+    _close(want, got)
+    assert got.trace.force_n.shape == (3, N) and got.status.shape == (3,)
+    shared = jax.jit(lambda c, k: rollout_batch(PLANT, PARAMS, PIController(), c, k, in_axes=(None, batch_axes(c, "kp_mps_per_n")),
+                                                force_ref=REF))(PIParams(gains.kp_mps_per_n, 1e-2), keys)
+    _close(shared.trace.force_n[1], _pi(gains.kp_mps_per_n[1], 1e-2, keys[1]).trace.force_n)
+
+
+def test_rollout_trials_batch_equals_vmapped_rollout_trials():
+    from softforce.control import ActorCriticController, ActorCriticParams
+    from softforce.rollout import batch_axes, rollout_trials_batch
+
+    ctrl = ActorCriticController()
+    params = ActorCriticParams(actor_lr=jnp.array([1e-9, 1e-8]), critic_lr=jnp.array([1e-4, 1e-5]))
+    ax = batch_axes(params, "actor_lr", "critic_lr")
+    refs = jax.tree_util.tree_map(lambda x: jnp.stack([x[:300], x[:300]]), REF)
+    keys = jax.random.split(jax.random.key(2), 2)
+    want = jax.jit(jax.vmap(lambda c, k: rollout_trials(PLANT, PARAMS, ctrl, c, k, force_refs=refs), in_axes=(ax, 0)))(params, keys)
+    got = jax.jit(lambda c, k: rollout_trials_batch(PLANT, PARAMS, ctrl, c, k, in_axes=(None, ax), force_refs=refs))(params, keys)
+    _close(want, got, rtol=1e-4)
+    assert got.trace.force_n.shape == (2, 2, 300) and got.status.shape == (2, 2)
+    per_env = jax.tree_util.tree_map(lambda x: jnp.stack([x, 0.5 * x]), refs)
+    got2 = jax.jit(lambda c, k: rollout_trials_batch(PLANT, PARAMS, ctrl, c, k, in_axes=(None, ax), force_refs=per_env))(params, keys)
+    _close(got.trace.force_n[0], got2.trace.force_n[0], rtol=1e-4)
+    assert not np.allclose(got.trace.force_ref_n[1], got2.trace.force_ref_n[1])
+
+
+def test_batch_axes_names_a_wrong_field():
+    from softforce.rollout import batch_axes
+
+    with pytest.raises(ValueError, match="has no field 'kp'"):
+        batch_axes(PIParams(1e-3, 1e-2), "kp")
