@@ -22,6 +22,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import jax
@@ -34,7 +35,7 @@ from .config import check_fields, from_args, to_dict
 from .control import ComplianceController, ComplianceParams
 from .errors import UsageError, check_range
 from .plants import make_plant
-from .rollout import rollout
+from .rollout import batch_axes, rollout_batch
 
 __all__ = ["CollectConfig", "collect", "write_collected", "plot_collected", "add_arguments", "config_from_args", "main"]
 
@@ -116,11 +117,15 @@ def _reference(family: int, key, cfg: CollectConfig) -> tr.Reference:
     return tr.random_steps(key, level_range=(0.0, cfg.amplitude_range_m[1]), n_samples=n)
 
 
-def _references(cfg: CollectConfig, key) -> tuple[tr.Reference, np.ndarray]:
+def _families(cfg: CollectConfig) -> np.ndarray:
+    return np.arange(cfg.n_trials) % len(FAMILIES)
+
+
+@functools.partial(jax.jit, static_argnums=0)  # one compile instead of dozens of eager ops (slow on a GPU)
+def _references(cfg: CollectConfig, key) -> tr.Reference:
     keys = jax.random.split(key, cfg.n_trials)
-    fams = np.arange(cfg.n_trials) % len(FAMILIES)
-    refs = [_reference(int(f), k, cfg) for f, k in zip(fams, keys)]
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *refs), fams
+    refs = [_reference(int(f), keys[i], cfg) for i, f in enumerate(_families(cfg))]
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *refs)
 
 
 def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, faults=None) -> dict:
@@ -147,19 +152,20 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
     plant.validate(base)
     key = jax.random.key(cfg.seed)
     k_ref, k_sponge, k_run = jax.random.split(key, 3)
-    refs, fams = _references(cfg, k_ref)
+    refs, fams = _references(cfg, k_ref), _families(cfg)
     scale = 1.0 + cfg.stiffness_spread * jax.random.uniform(k_sponge, (cfg.n_trials,), minval=-1.0, maxval=1.0)
     keys = jax.random.split(k_run, cfg.n_trials)
     ctrl = ComplianceController()
     cparams = ComplianceParams(cfg.a_mps_per_n, cfg.kp_per_s)
 
-    def one(ref, s, k):
+    def batch(ref, s, k):
         c = base.contact
-        params = base.replace(contact=c.replace(k_eq_n_per_m=c.k_eq_n_per_m * s, k_branch_n_per_m=c.k_branch_n_per_m * s))
-        out = rollout(plant, params, ctrl, cparams, k, position_ref=ref)
+        scaled = jax.vmap(lambda s: c.replace(k_eq_n_per_m=c.k_eq_n_per_m * s, k_branch_n_per_m=c.k_branch_n_per_m * s))(s)
+        params = base.replace(contact=scaled)
+        out = rollout_batch(plant, params, ctrl, cparams, k, in_axes=(batch_axes(params, "contact"), None), position_ref=ref)
         return out.trace, out.status
 
-    run = jax.jit(jax.vmap(one))
+    run = jax.jit(batch)
     chunks = []
     starts = range(0, cfg.n_trials, cfg.chunk_trials)
     if progress:

@@ -246,6 +246,9 @@ class TrainConfig:
       drop_contact_lost: drop samples flagged contact_lost from the dataset (False).
       chunk_epochs: epochs per jitted chunk in `softforce.train.run_train` (progress,
         resumption); does not change the results.
+      device: where `softforce.train.run_train` trains: ``"cpu"`` (the default: each step of
+        this small network is a few tiny kernels, faster on the host than on a GPU; timings in
+        docs/neural_model.md) or ``"default"`` (JAX's default device).
     """
 
     epochs: int = 300
@@ -263,6 +266,7 @@ class TrainConfig:
     filter_order: int = 2
     drop_contact_lost: bool = False
     chunk_epochs: int = 10
+    device: str = "cpu"
 
     def __post_init__(self):
         check_fields(self)
@@ -300,6 +304,8 @@ class TrainConfig:
         if (not isinstance(self.hidden, tuple) or not self.hidden or len(self.hidden) > 16
                 or any(isinstance(h, bool) or not isinstance(h, (int, np.integer)) or not 1 <= h <= 4096 for h in self.hidden)):
             raise UsageError(f"TrainConfig.hidden must be 1 to 16 layer widths, integers in 1..4096 (got {self.hidden!r})")
+        if self.device not in ("cpu", "default"):
+            raise UsageError(f"TrainConfig.device must be 'cpu' or 'default' (got {self.device!r})")
         for name in ("scale_target", "drop_contact_lost"):
             if not isinstance(getattr(self, name), bool):
                 raise UsageError(f"TrainConfig.{name} must be true or false (got {getattr(self, name)!r})")

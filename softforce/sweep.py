@@ -12,7 +12,7 @@
 The flattened product is cut into chunks of ``chunk_size`` rollouts; each chunk is padded to
 a multiple of the number of local devices, sharded along its one axis over a 1-D
 `jax.sharding.Mesh` of ``jax.devices()`` (``NamedSharding(mesh, P("sweep"))``) and evaluated
-by one jitted ``jax.vmap`` of `softforce.rollout.rollout` that returns only the metrics,
+by one jitted `softforce.rollout.rollout_batch` that returns only the metrics,
 never the traces. A short Python loop drives the chunks behind a tqdm bar and saves each
 finished chunk atomically (``DIR/chunks/chunk_00000.npz``); a rerun with the same
 arguments skips them, so an interrupted sweep resumes. With several hosts, see
@@ -63,7 +63,7 @@ from .control import PController, PIController, PIParams, PParams
 from .errors import UsageError, check_range
 from .plants.base import STATUS_PROTECTIVE_STOP, describe_status
 from .reproduce import KI_RANGE, KP_RANGE  # the project's one declared gain search range
-from .rollout import SafetyLimits, rollout
+from .rollout import SafetyLimits, batch_axes, rollout_batch
 
 __all__ = [
     "REFERENCES",
@@ -306,12 +306,8 @@ def make_evaluator(cfg: SweepConfig, plant=None, plant_params=None, safety: Safe
     ctrl = PIController() if cfg.controller == "PI" else PController()
     master = jax.random.key(cfg.seed)
 
-    def one(kp, ki, ref_i, k_scale, t_scale, seed):
-        params = base.replace(contact=_scaled_sponge(base.contact, k_scale, t_scale))
-        cparams = PIParams(kp, ki) if cfg.controller == "PI" else PParams(kp)
-        ref = tr.Reference(value=ref_value[ref_i], rate=ref_rate[ref_i])
-        out = rollout(plant, params, ctrl, cparams, jax.random.fold_in(master, seed), force_ref=ref, safety=safety)
-        f, r = out.trace.force_n, out.trace.force_ref_n
+    def scores(trace, status, stop_step, first_bad_step, ref_i):
+        f, r = trace.force_n, trace.force_ref_n
         nan = jnp.full((), jnp.nan, f.dtype)
         step = is_step[ref_i]
         if len(onsets):
@@ -326,11 +322,11 @@ def make_evaluator(cfg: SweepConfig, plant=None, plant_params=None, safety: Safe
             "transition_mean": transition,
             "steady_state_mse": steady,
             "settled_steps": settled.astype(jnp.int32),
-            "contact_losses": metrics_lib.count_events(~out.trace.contact, count_initial=False),
+            "contact_losses": metrics_lib.count_events(~trace.contact, count_initial=False),
             "max_abs_force_error": jnp.max(jnp.abs(r - f)),
-            "status": out.status.astype(jnp.int32),
-            "stop_step": out.stop_step.astype(jnp.int32),
-            "first_bad_step": out.first_bad_step.astype(jnp.int32),
+            "status": status.astype(jnp.int32),
+            "stop_step": stop_step.astype(jnp.int32),
+            "first_bad_step": first_bad_step.astype(jnp.int32),
         }
 
     mesh = jax.sharding.Mesh(np.asarray(jax.devices() if devices is None else devices), ("sweep",))
@@ -338,7 +334,14 @@ def make_evaluator(cfg: SweepConfig, plant=None, plant_params=None, safety: Safe
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
 
     def batch(points):
-        return jax.vmap(one)(*(points[k] for k in _SWEPT))
+        kp, ki, ref_i, k_scale, t_scale, seed = (points[k] for k in _SWEPT)
+        params = base.replace(contact=jax.vmap(_scaled_sponge, in_axes=(None, 0, 0))(base.contact, k_scale, t_scale))
+        cparams = PIParams(kp, ki) if cfg.controller == "PI" else PParams(kp)
+        keys = jax.vmap(lambda s: jax.random.fold_in(master, s))(seed)
+        ref = tr.Reference(value=ref_value[ref_i], rate=ref_rate[ref_i])
+        out = rollout_batch(plant, params, ctrl, cparams, keys, in_axes=(batch_axes(params, "contact"), 0),
+                            force_ref=ref, safety=safety)
+        return jax.vmap(scores)(out.trace, out.status, out.stop_step, out.first_bad_step, ref_i)
 
     return jax.jit(batch, in_shardings=(sharded,), out_shardings=replicated), sharded
 

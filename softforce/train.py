@@ -28,6 +28,7 @@ Command line (mounted by `softforce.cli` as ``softforce train``)::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -143,6 +144,16 @@ def _trainer(config: TrainConfig, n_train: int, target_scale_mps: float):
     return _cached_trainer(loop_only, n_train, target_scale_mps)
 
 
+def _train_device(config: TrainConfig):
+    """The `jax.default_device` context of ``config.device`` (the host CPU when JAX has one)."""
+    if config.device == "cpu":
+        try:
+            return jax.default_device(jax.devices("cpu")[0])
+        except RuntimeError:  # JAX_PLATFORMS without cpu: train where JAX can
+            pass
+    return contextlib.nullcontext()
+
+
 def run_train(
     data_paths: Sequence[str | os.PathLike],
     out_dir: str | os.PathLike,
@@ -190,7 +201,7 @@ def run_train(
     if out_dir.exists() and not out_dir.is_dir():
         raise UsageError(f"--out {out_dir} exists and is not a folder")
 
-    with _io.OutputLock(out_dir):
+    with _io.OutputLock(out_dir), _train_device(config):
         logs = [read_log(p, sample_rate_hz) for p in data_paths]
         ds = make_dataset(
             logs, seed=config.seed, test_fraction=config.test_fraction, val_fraction=config.val_fraction,
@@ -402,6 +413,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--seed", type=int, default=d.seed, metavar="S", help="seed of the weights, the shuffling and the split, in 0..2**32-1")
     parser.add_argument("--sample-rate", dest="sample_rate", type=float, default=None, metavar="HZ",
                         help="sample rate (Hz) of logs whose sidecar declares none (default: 125 Hz)")
+    parser.add_argument("--device", choices=["cpu", "default"], default=d.device,
+                        help="train on the host CPU (default; faster than a GPU for this small network) or on JAX's default device")
     parser.add_argument("--fresh", action="store_true", help="ignore a saved training state in --out and start again")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--no-plots", action="store_true", help="write no PNG plots")
