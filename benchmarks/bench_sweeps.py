@@ -33,7 +33,7 @@ def _refs():
     return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *refs)
 
 
-def bench_pi(plant_name: str, n_pairs: int, chunk: int):
+def bench_pi(plant_name: str, n_pairs: int, chunk: int, loop: str = "batch"):
     plant = sf.make_plant(plant_name)
     pp = plant.default_params()
     refs = _refs()
@@ -46,10 +46,19 @@ def bench_pi(plant_name: str, n_pairs: int, chunk: int):
         e = out.trace.force_ref_n - out.trace.force_n
         return jnp.mean(e**2), out.status
 
-    per_ref = jax.vmap(one, in_axes=(None, None, 0, None))
-    f = jax.jit(jax.vmap(per_ref, in_axes=(0, 0, None, None)))
-    key = jax.random.key(0)
+    def batch(kp, ki, refs, keys):  # the same rollouts through rollout_batch: pair-major, 4 references each
+        n, n_ref = kp.shape[0], refs.value.shape[0]
+        gains = sf.PIParams(jnp.repeat(kp, n_ref), jnp.repeat(ki, n_ref))
+        ref = jax.tree_util.tree_map(lambda a: jnp.tile(a, (n, 1)), refs)
+        keys = keys.reshape(n * n_ref)
+        out = sf.rollout_batch(plant, pp, sf.PIController(), gains, keys, in_axes=(None, 0), force_ref=ref)
+        e = out.trace.force_ref_n - out.trace.force_n
+        return jnp.mean(e**2, axis=-1).reshape(n, n_ref), out.status.reshape(n, n_ref)
+
+    per_ref = jax.vmap(one, in_axes=(None, None, 0, 0))
+    f = jax.jit(jax.vmap(per_ref, in_axes=(0, 0, None, 0)) if loop == "vmap" else batch)
     chunk = min(chunk, n_pairs)
+    key = jax.random.split(jax.random.key(0), chunk * 4).reshape(chunk, 4)  # one sensor-noise key per rollout
     t0 = time.perf_counter()
     jax.block_until_ready(f(jnp.asarray(kp[:chunk]), jnp.asarray(ki[:chunk]), refs, key))
     compile_s = time.perf_counter() - t0
@@ -65,7 +74,7 @@ def bench_pi(plant_name: str, n_pairs: int, chunk: int):
     run_s = time.perf_counter() - t0
     rollouts = n_pairs * 4
     return {
-        "bench": f"pi_sweep_{plant_name}", "pairs": n_pairs, "references": 4, "samples": 3300, "chunk": chunk,
+        "bench": f"pi_sweep_{plant_name}_{loop}", "loop": loop, "pairs": n_pairs, "references": 4, "samples": 3300, "chunk": chunk,
         "compile_s": compile_s, "run_s": run_s, "rollouts_per_s": rollouts / run_s,
         "control_steps_per_s": rollouts * 3300 / run_s,
         "physics_steps_per_s": rollouts * 3300 * plant.n_substeps / run_s,
@@ -104,12 +113,14 @@ def main():
     p.add_argument("--pairs", type=int, default=256, help="PI gain pairs")
     p.add_argument("--chunk", type=int, default=100000, help="gain pairs per jitted call")
     p.add_argument("--agents", type=int, default=64, help="actor-critic agents (0 to skip)")
+    p.add_argument("--loop", default="batch,vmap",
+                   help="comma list: batch (softforce.rollout_batch, the vmap inside the time scan), vmap (jax.vmap of rollout)")
     p.add_argument("--out", default=None, help="write results JSON here")
     a = p.parse_args()
     info = {"date": datetime.date.today().isoformat(), "devices": [str(d) for d in jax.devices()],
             "device_kind": jax.devices()[0].device_kind, "versions": versions()}
     print(json.dumps(info, indent=1))
-    rows = [bench_pi(name, a.pairs, a.chunk) for name in a.plant.split(",") if name]
+    rows = [bench_pi(name, a.pairs, a.chunk, loop) for name in a.plant.split(",") if name for loop in a.loop.split(",") if loop]
     if a.agents:
         rows.append(bench_ac(a.agents))
     for r in rows:

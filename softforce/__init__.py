@@ -7,7 +7,8 @@ The public API, re-exported from the modules where each concept lives:
 * references: `softforce.trajectories`; filters: `softforce.signal`; metrics: `softforce.metrics`
 * controllers: `PController`, `PIController`, `FeedforwardPIController`, `ComplianceController`,
   `ActorCriticController` and their parameter pytrees
-* the closed loop: `rollout`, `rollout_trials`, `SafetyLimits`
+* the closed loop: `rollout`, `rollout_trials`, their batch-inside forms `rollout_batch`,
+  `rollout_trials_batch` (with `batch_axes`), `SafetyLimits`
 * the real-time loop: `OnlineController`, `save_controller`, `load_controller` (`softforce.online`);
   robots `SimulatedRobot`, `RTDERobot` (`softforce.robot`)
 """
@@ -33,7 +34,7 @@ from .errors import SoftforceError, UsageError
 from .online import OnlineController, load_controller, save_controller
 from .plants import AxisPlant, Observation, PlantParams, PlantState, describe_status, make_plant
 from .robot import RTDERobot, SimulatedRobot
-from .rollout import RolloutResult, SafetyLimits, rollout, rollout_trials
+from .rollout import RolloutResult, SafetyLimits, batch_axes, rollout, rollout_batch, rollout_trials, rollout_trials_batch
 from .sensors import FaultParams, SensorParams
 
 
@@ -84,7 +85,10 @@ __all__ = [
     "online",
     "robot",
     "rollout",
+    "rollout_batch",
     "rollout_trials",
+    "rollout_trials_batch",
+    "batch_axes",
     "save_controller",
     "signal",
     "simulate_indentation",
