@@ -123,9 +123,17 @@ def _families(cfg: CollectConfig) -> np.ndarray:
 
 @functools.partial(jax.jit, static_argnums=0)  # one compile instead of dozens of eager ops (slow on a GPU)
 def _references(cfg: CollectConfig, key) -> tr.Reference:
+    """Trial i's reference from family i mod 5 and key i; one vmap per family keeps the program small."""
     keys = jax.random.split(key, cfg.n_trials)
-    refs = [_reference(int(f), keys[i], cfg) for i, f in enumerate(_families(cfg))]
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *refs)
+    fams = _families(cfg)
+    rows, parts = [], []
+    for f in range(len(FAMILIES)):
+        idx = np.flatnonzero(fams == f)
+        if len(idx):
+            rows.append(idx)
+            parts.append(jax.vmap(lambda k, f=f: _reference(f, k, cfg))(keys[idx]))
+    order = np.argsort(np.concatenate(rows))
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[order], *parts)
 
 
 def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, faults=None) -> dict:

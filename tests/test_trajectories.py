@@ -238,3 +238,17 @@ def test_usage_error_is_value_error():
 def test_traced_n_samples_is_rejected():
     with pytest.raises(UsageError, match="static Python int"):
         jax.jit(lambda n: tr.sinusoid(1.0, 0.1, n_samples=n))(10)
+
+
+def test_collect_references_are_family_i_mod_5_with_key_i():
+    """collect builds its references in one jit, one vmap per family; each trial's equals a direct call."""
+    from softforce import collect
+
+    cfg = collect.CollectConfig(n_trials=7, n_samples=200)
+    refs = collect._references(cfg, jax.random.key(5))
+    keys = jax.random.split(jax.random.key(5), 7)
+    assert refs.value.shape == (7, 200)
+    for i in range(7):
+        r = collect._reference(i % 5, keys[i], cfg)
+        np.testing.assert_allclose(refs.value[i], r.value, atol=1e-7)
+        np.testing.assert_allclose(refs.rate[i], r.rate, atol=1e-6)
