@@ -19,13 +19,18 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
+
+if "--host-devices" in sys.argv:  # must reach XLA before JAX starts
+    _n = sys.argv[sys.argv.index("--host-devices") + 1]
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_n}"
 
 import jax
 import numpy as np
 
 from softforce.data import make_dataset, synthetic_log
-from softforce.model import SpongeModel, TrainConfig, check_history, make_train, predict
+from softforce.model import SpongeModel, TrainConfig, check_history, make_train, predict, train_seeds
 
 
 def _cpu_name() -> str:
@@ -51,8 +56,12 @@ def bench_jax(ds, train_data, val_data, epochs: int, n_seeds: int):
     train = make_train(TrainConfig(epochs=epochs), len(ytr), float(ds.y_scaler.scale))
     if n_seeds == 1:
         fn, keys = jax.jit(train), jax.random.key(0)
-    else:
-        fn = jax.jit(jax.vmap(train, in_axes=(0, None, None, None, None)))
+    else:  # as softforce.model.train_seeds: the seed axis sharded over the devices (--host-devices on a CPU)
+        devs = jax.devices() if n_seeds % len(jax.devices()) == 0 else jax.devices()[:1]
+        mesh = jax.sharding.Mesh(np.asarray(devs), ("seed",))
+        shard = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+        rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+        fn = jax.jit(jax.vmap(train, in_axes=(0, None, None, None, None)), in_shardings=(shard,) + (rep,) * 4)
         keys = jax.random.split(jax.random.key(0), n_seeds)
     compiled = fn.lower(keys, Xtr, ytr, Xva, yva).compile()
     t1 = time.perf_counter()
@@ -135,13 +144,16 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--repeat", type=int, default=1, help="repeat the JAX measurements, report the best")
     ap.add_argument("--no-torch", action="store_true")
+    ap.add_argument("--host-devices", type=int, default=None, metavar="N",
+                    help="expose N CPU cores as JAX devices (XLA_FLAGS), over which the seeds are sharded")
     ap.add_argument("--json", default=None, help="also write the numbers to this JSON file")
     args = ap.parse_args(argv)
 
     ds, tr, va = _data()
     load_before = os.getloadavg()[0]
     print(f"{ds.n_samples} samples ({len(tr[1])} train = {len(tr[1]) // 128} minibatches/epoch), "
-          f"{args.epochs} epochs, batch 128, {os.cpu_count()} CPU cores, jax {jax.__version__} on {jax.devices()[0].platform}")
+          f"{args.epochs} epochs, batch 128, {os.cpu_count()} CPU cores, jax {jax.__version__} on {len(jax.devices())} "
+          f"{jax.devices()[0].platform} device(s)")
     rows = {}
     best1 = min((bench_jax(ds, tr, va, args.epochs, 1) for _ in range(args.repeat)), key=lambda r: r[0])
     total1, comp1, (train, (state, hist)) = best1

@@ -35,6 +35,8 @@ for the whole loop, vmappable over seeds::
     model = SpongeModel.from_train_state(train.trainer, state, ds.x_scaler, ds.y_scaler)
     states, histories = jax.jit(jax.vmap(train, in_axes=(0, None, None, None, None)))(
         jax.random.split(jax.random.key(0), 8), X_tr, y_tr, X_va, y_va)   # 8 seeds at once
+    states, histories = train_seeds(TrainConfig(), jax.random.split(jax.random.key(0), 8),
+                                    X_tr, y_tr, X_va, y_va)                # the same, over all devices
 """
 
 from __future__ import annotations
@@ -70,6 +72,7 @@ __all__ = [
     "SpongeModel",
     "make_trainer",
     "make_train",
+    "train_seeds",
     "check_history",
     "shuffle_indices",
     "neural_params_from_state",
@@ -565,6 +568,44 @@ def make_train(config: TrainConfig, n_train: int, target_scale_mps: float = 1.0)
 
     train.trainer = trainer
     return train
+
+
+def train_seeds(config: TrainConfig, keys, X_train, y_train, X_val, y_val, *, target_scale_mps: float = 1.0, devices=None):
+    """Train one model per key at once: `make_train` vmapped over seeds, the seed axis sharded over devices.
+
+    Args:
+      config: `TrainConfig`.
+      keys: PRNG keys, shape (S,): one model each.
+      X_train, y_train, X_val, y_val: scaled float32 data, shared by every seed.
+      target_scale_mps: the target's scale (m/s per scaled unit) for the MAE columns.
+      devices: devices to spread the seeds over (default ``jax.devices()``); the seeds are
+        sharded when their number is a multiple of the device count, else run on the first.
+        On a CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` (set before JAX
+        starts) exposes N cores as devices: on this workplace's 2 cores that brought 8 seeds
+        from 4.3x to about 3x one seed's time (docs/neural_model.md).
+
+    Returns:
+      ``(states, histories)`` with a leading seed axis; the same numbers whatever the devices, to
+      float32 rounding (each device's share of the seeds is its own batched program).
+
+    Examples:
+      >>> import jax, numpy as np
+      >>> X, y = np.zeros((64, 3), np.float32), np.zeros(64, np.float32)
+      >>> states, hist = train_seeds(TrainConfig(epochs=2, batch_size=32), jax.random.split(jax.random.key(0), 2),
+      ...                            X, y, X[:8], y[:8])
+      >>> hist["val_loss"].shape
+      (2, 2)
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    n_seeds = int(np.shape(keys)[0])
+    if n_seeds % len(devices):
+        devices = devices[:1]
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("seed",))
+    by_seed = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+    shared = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    train = make_train(config, int(np.shape(y_train)[0]), target_scale_mps)
+    fn = jax.jit(jax.vmap(train, in_axes=(0, None, None, None, None)), in_shardings=(by_seed,) + (shared,) * 4)
+    return fn(keys, X_train, y_train, X_val, y_val)
 
 
 def check_history(state: TrainState, offset: int = 0) -> None:

@@ -369,3 +369,34 @@ def test_quality_target_on_synthetic_study_sized_data(tmp_path):
     synthetic_log(seed=0).write(path)
     s = run_train([path], tmp_path / "out", TrainConfig(), progress=False)
     assert s["metrics"]["test_mae_mps"] <= 1.0e-4, s["metrics"]
+
+
+_SEEDS_SCRIPT = """
+import sys, jax, numpy as np
+from softforce.data import make_dataset, synthetic_log
+from softforce.model import TrainConfig, train_seeds
+ds = make_dataset(synthetic_log(n_trials=2, n_samples=400, seed=0), seed=0)
+(X, y), (Xv, yv) = ds.scaled("train"), ds.scaled("val")
+states, hist = train_seeds(TrainConfig(epochs=3, batch_size=32), jax.random.split(jax.random.key(0), 4), X, y, Xv, yv)
+leaves = jax.tree.leaves(states.params)
+print("SHARDS", len(leaves[0].sharding.device_set))
+np.savez(sys.argv[1], val=np.asarray(hist["val_mae_mps"]), *[np.asarray(a) for a in leaves])
+"""
+
+
+def test_train_seeds_shards_over_devices_to_float32_rounding(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    out = {}
+    for n in (1, 2):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
+        p = subprocess.run([sys.executable, "-c", _SEEDS_SCRIPT, str(tmp_path / f"d{n}.npz")], env=env,
+                           capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-3000:]
+        assert f"SHARDS {n}" in p.stdout
+        out[n] = dict(np.load(tmp_path / f"d{n}.npz"))
+    assert out[1]["val"].shape == (4, 3)
+    for k in out[1]:
+        np.testing.assert_allclose(out[1][k], out[2][k], rtol=1e-6, atol=1e-7, err_msg=k)
