@@ -576,7 +576,10 @@ def train_seeds(config: TrainConfig, keys, X_train, y_train, X_val, y_val, *, ta
     Args:
       config: `TrainConfig`.
       keys: PRNG keys, shape (S,): one model each.
-      X_train, y_train, X_val, y_val: scaled float32 data, shared by every seed.
+      X_train: scaled training features (N, 3), float32, shared by every seed.
+      y_train: scaled training targets (N,).
+      X_val: scaled validation features.
+      y_val: scaled validation targets.
       target_scale_mps: the target's scale (m/s per scaled unit) for the MAE columns.
       devices: devices to spread the seeds over (default ``jax.devices()``); the seeds are
         sharded when their number is a multiple of the device count, else run on the first.

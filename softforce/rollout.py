@@ -301,15 +301,19 @@ def rollout_batch(
     against a vmapped `rollout` (no fixed-point search over the scan's carry).
 
     Args:
-      plant, controller, safety: as in `rollout`.
+      plant: `AxisPlant` or `MJXPlant`.
       plant_params: `PlantParams`, shared or with a leading batch axis (see `in_axes`).
+      controller: a `softforce.control` controller.
       ctrl_params: the controller's parameter pytree, shared or batched (see `in_axes`).
       keys: PRNG keys, shape (B,): one environment each.
       in_axes: vmap axes (0 or None, or a pytree prefix of them) of `plant_params` and `ctrl_params`.
-      force_ref, position_ref: a `Reference` shared by the batch (value shape (T,)) or one per
+      force_ref: a force `Reference` (N) shared by the batch (value shape (T,)) or one per
         environment (value shape (B, T)), or None.
+      position_ref: a position `Reference` (m), shared or per environment as `force_ref`, or None.
       n_steps: samples (default: the references' length).
-      plant_state, ctrl_state: batched states (leading axis B) to continue from, or None.
+      safety: `SafetyLimits` (static).
+      plant_state: batched `PlantState` (leading axis B) to continue from, or None.
+      ctrl_state: batched controller state to continue from, or None.
 
     Returns:
       `RolloutResult` with a leading batch axis B (traces (B, T)).
@@ -434,11 +438,16 @@ def rollout_trials_batch(
     """A batch of back-to-back trial sequences, equal to ``jax.vmap(rollout_trials)`` (see `rollout_batch`).
 
     Args:
-      plant, controller, safety: as in `rollout_trials`.
-      plant_params, ctrl_params, in_axes: as in `rollout_batch`.
+      plant: `AxisPlant` or `MJXPlant`.
+      plant_params: `PlantParams`, shared or batched (see `in_axes`).
+      controller: a `softforce.control` controller.
+      ctrl_params: the controller's parameter pytree, shared or batched (see `in_axes`).
       keys: PRNG keys, shape (B,).
-      force_refs, position_refs: references with a trial axis, shared (value shape (n_trials, T)) or
-        one sequence per environment ((B, n_trials, T)), or None.
+      in_axes: vmap axes of `plant_params` and `ctrl_params`, as in `rollout_batch`.
+      force_refs: force references (N) with a trial axis, shared (value shape (n_trials, T)) or one
+        sequence per environment ((B, n_trials, T)), or None.
+      position_refs: position references (m), shaped as `force_refs`, or None.
+      safety: `SafetyLimits` (static).
 
     Returns:
       `RolloutResult` with traces (B, n_trials, T), status and stop_step (B, n_trials), states (B, ...).
