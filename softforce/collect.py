@@ -136,13 +136,15 @@ def _references(cfg: CollectConfig, key) -> tr.Reference:
     return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[order], *parts)
 
 
-def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, faults=None) -> dict:
+def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, faults=None, devices=None) -> dict:
     """Run the data collection; returns numpy arrays of shape (n_trials, n_samples).
 
     Args:
       cfg: the `CollectConfig`.
       progress: show a progress bar over the chunks.
       faults: `softforce.sensors.FaultParams` injected into every trial (default: none).
+      devices: devices to shard each chunk's trials over (default ``jax.devices()``); the logs
+        do not depend on them.
 
     Returns:
       dict with ``t`` (s), ``z`` (m), ``fz`` (N), ``vz_cmd`` (m/s), ``contact_lost`` (bool),
@@ -173,7 +175,12 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
         out = rollout_batch(plant, params, ctrl, cparams, k, in_axes=(batch_axes(params, "contact"), None), position_ref=ref)
         return out.trace, out.status
 
-    run = jax.jit(batch)
+    # Each chunk is sharded along its trials over every device (padded with copies of its first trial
+    # to a multiple of the device count); the trials do not depend on the device count.
+    devs = jax.devices() if devices is None else list(devices)
+    mesh = jax.sharding.Mesh(np.asarray(devs), ("trial",))
+    by_trial = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trial"))
+    run = jax.jit(batch, in_shardings=(by_trial,) * 3)
     chunks = []
     starts = range(0, cfg.n_trials, cfg.chunk_trials)
     if progress:
@@ -182,8 +189,10 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
         starts = tqdm(list(starts), desc="collect", unit="chunk")
     for i in starts:
         j = min(i + cfg.chunk_trials, cfg.n_trials)
-        sl = jax.tree_util.tree_map(lambda x: x[i:j], (refs, scale, keys))
-        chunks.append(jax.device_get(run(*sl)))
+        rows = np.arange(i, j)
+        rows = np.concatenate([rows, np.full(-len(rows) % len(devs), i)])
+        sl = jax.tree_util.tree_map(lambda x: jax.device_put(x[rows], by_trial), (refs, scale, keys))
+        chunks.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[: j - i], jax.device_get(run(*sl))))
     trace = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *[c[0] for c in chunks])
     status = np.concatenate([c[1] for c in chunks])
     t = np.arange(cfg.n_samples) * plant.dt_s
