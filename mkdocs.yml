@@ -101,7 +101,8 @@ nav:
       - Render a rollout to GIF or MP4: render.md
   - The study in simulation:
       - Reproduction: reproduction.md
-      - "Tables: paper scale, H100": results/reproduce_paper_h100_tables.md
+      - "Tables: paper scale, H100": results/reproduce_paper_h100_final_tables.md
+      - "Tables: paper scale, H100 (first run)": results/reproduce_paper_h100_tables.md
       - "Tables: paper scale, H200": results/reproduce_paper_h200_tables.md
       - "Tables: CPU run": results/reproduce_cpu_tables.md
   - Beyond the study:

@@ -136,6 +136,29 @@ def _references(cfg: CollectConfig, key) -> tr.Reference:
     return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[order], *parts)
 
 
+@functools.lru_cache(maxsize=None)
+def _collect_fn(plant_name: str, devices: tuple):
+    """The jitted chunk of trials, compiled once per plant, device set and chunk shape.
+
+    Each chunk is sharded along its trials over `devices` (the caller pads it to a multiple of
+    their count); a trial's numbers do not depend on the device count.
+    """
+    plant = make_plant(plant_name)
+    ctrl = ComplianceController()
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("trial",))
+    by_trial = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trial"))
+    shared = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+    def batch(base, cparams, ref, s, k):
+        c = base.contact
+        scaled = jax.vmap(lambda s: c.replace(k_eq_n_per_m=c.k_eq_n_per_m * s, k_branch_n_per_m=c.k_branch_n_per_m * s))(s)
+        params = base.replace(contact=scaled)
+        out = rollout_batch(plant, params, ctrl, cparams, k, in_axes=(batch_axes(params, "contact"), None), position_ref=ref)
+        return out.trace, out.status
+
+    return jax.jit(batch, in_shardings=(shared, shared) + (by_trial,) * 3), by_trial
+
+
 def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, faults=None, devices=None) -> dict:
     """Run the data collection; returns numpy arrays of shape (n_trials, n_samples).
 
@@ -165,22 +188,9 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
     refs, fams = _references(cfg, k_ref), _families(cfg)
     scale = 1.0 + cfg.stiffness_spread * jax.random.uniform(k_sponge, (cfg.n_trials,), minval=-1.0, maxval=1.0)
     keys = jax.random.split(k_run, cfg.n_trials)
-    ctrl = ComplianceController()
     cparams = ComplianceParams(cfg.a_mps_per_n, cfg.kp_per_s)
-
-    def batch(ref, s, k):
-        c = base.contact
-        scaled = jax.vmap(lambda s: c.replace(k_eq_n_per_m=c.k_eq_n_per_m * s, k_branch_n_per_m=c.k_branch_n_per_m * s))(s)
-        params = base.replace(contact=scaled)
-        out = rollout_batch(plant, params, ctrl, cparams, k, in_axes=(batch_axes(params, "contact"), None), position_ref=ref)
-        return out.trace, out.status
-
-    # Each chunk is sharded along its trials over every device (padded with copies of its first trial
-    # to a multiple of the device count); the trials do not depend on the device count.
-    devs = jax.devices() if devices is None else list(devices)
-    mesh = jax.sharding.Mesh(np.asarray(devs), ("trial",))
-    by_trial = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("trial"))
-    run = jax.jit(batch, in_shardings=(by_trial,) * 3)
+    devs = tuple(jax.devices() if devices is None else devices)
+    run, by_trial = _collect_fn(cfg.plant, devs)
     chunks = []
     starts = range(0, cfg.n_trials, cfg.chunk_trials)
     if progress:
@@ -192,7 +202,7 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
         rows = np.arange(i, j)
         rows = np.concatenate([rows, np.full(-len(rows) % len(devs), i)])
         sl = jax.tree_util.tree_map(lambda x: jax.device_put(x[rows], by_trial), (refs, scale, keys))
-        chunks.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[: j - i], jax.device_get(run(*sl))))
+        chunks.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[: j - i], jax.device_get(run(base, cparams, *sl))))
     trace = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *[c[0] for c in chunks])
     status = np.concatenate([c[1] for c in chunks])
     t = np.arange(cfg.n_samples) * plant.dt_s

@@ -119,10 +119,14 @@ class RolloutResult:
 
 
 def _ref_arrays(ref, n):
+    """(value, rate) of a reference cut to its first n samples; zeros without one."""
     if ref is None:
         z = jnp.zeros(n)
         return z, z
-    return jnp.asarray(ref.value, float), jnp.asarray(ref.rate, float)
+    value, rate = jnp.asarray(ref.value, float), jnp.asarray(ref.rate, float)
+    if value.shape[-1] < n:
+        raise ValueError(f"the reference has {value.shape[-1]} samples, fewer than n_steps={n}")
+    return value[..., :n], rate[..., :n]
 
 
 def _lift(fn, axes):
@@ -227,7 +231,7 @@ def rollout(
       key: PRNG key (plant sensors and controller exploration).
       force_ref: force reference (`trajectories.Reference`, N and N/s), or None.
       position_ref: position reference (m and m/s), or None (compliance controller).
-      n_steps: samples (default: the reference's length).
+      n_steps: samples (default: the reference's length; fewer runs the reference's first n_steps).
       safety: `SafetyLimits` (static).
       plant_state: continue from this `PlantState` instead of a fresh reset.
       ctrl_state: continue from this controller state instead of a fresh init.

@@ -36,7 +36,7 @@ from softforce.data import DEFAULT_SAMPLE_RATE_HZ, DT_TOLERANCE, MIN_TRIAL_SAMPL
 from softforce.errors import UsageError
 from softforce.model import HISTORY_KEYS, SpongeModel, TrainConfig, load_model, make_trainer, save_model
 
-FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FAST = settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
 
 class _Stop(BaseException):
@@ -180,7 +180,7 @@ def _check_valid_log(log: Log) -> None:
         assert log.contact_lost.shape == (n,) and log.contact_lost.dtype == bool
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(bad_logs())
 def test_read_log_refuses_or_returns_a_valid_log(case):
     data, sidecar = case
@@ -195,7 +195,7 @@ def test_read_log_refuses_or_returns_a_valid_log(case):
             _check_valid_log(log)
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(exponent=st.integers(0, 308), column=st.sampled_from(["z", "fz"]), ramp=st.booleans())
 def test_make_dataset_refuses_overflowing_magnitudes(exponent, column, ramp):
     """Finite but absurd values (SI units expected) are refused, never turned into NaN features."""
@@ -237,7 +237,7 @@ def _stop(*a, **k):
     raise _Stop
 
 
-@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=50, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(bad_logs())
 def test_train_command_on_bad_logs_exits_with_one_line(case):
     data, sidecar = case
@@ -251,7 +251,7 @@ def test_train_command_on_bad_logs_exits_with_one_line(case):
             assert rc == 2
 
 
-@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=50, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(bad_logs(), st.sampled_from([[], ["--z-filter", "62.5"], ["--z-filter", "0"], ["--sample-rate", "100"]]))
 def test_identify_command_on_bad_logs_exits_with_one_line(case, extra):
     data, sidecar = case
@@ -387,7 +387,7 @@ def test_config_constructor_refuses_or_builds_a_valid_config(command, cls, data)
 
 
 @pytest.mark.parametrize("command, cls", COMMANDS, ids=[c for c, _ in COMMANDS])
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=25, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data(), fmt=st.sampled_from(["json", "toml", "yaml"]))
 def test_config_file_through_the_command_line(command, cls, data, fmt):
     """``softforce CMD --config FILE --print-config``: exit 0 with TOML, or 2 with one line."""
@@ -482,7 +482,7 @@ def damaged_checkpoints(draw, good):
             doc = json.loads(json.dumps(doc))
             if kind == "version":
                 doc["format_version"] = draw(st.sampled_from([0, 2, 99, -1, "1", 1.0, None, True, 10**30]))
-            elif kind == "arch":
+            elif kind == "arch" and isinstance(doc.get("architecture"), dict):
                 doc["architecture"][draw(st.sampled_from(["hidden", "n_inputs", "n_outputs", "activation", "type"]))] = draw(
                     st.sampled_from([[-1], [0], "x", [10**9], [], None, 3, 1.5, [4, 4], "relu", {"a": 1}]))
             elif kind == "drop_key":
@@ -517,7 +517,7 @@ def damaged_checkpoints(draw, good):
     return files
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=120, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_load_model_refuses_damaged_checkpoints(checkpoint, data):
     files = data.draw(damaged_checkpoints(checkpoint))
@@ -554,7 +554,7 @@ def train_state(tmp_path_factory):
     return template, path.read_bytes()
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=80, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_train_resume_ignores_damaged_states(train_state, data):
     template, good = train_state
