@@ -141,7 +141,7 @@ def _collect_fn(plant_name: str, devices: tuple):
     """The jitted chunk of trials, compiled once per plant, device set and chunk shape.
 
     Each chunk is sharded along its trials over `devices` (the caller pads it to a multiple of
-    their count); a trial's numbers do not depend on the device count.
+    their count); a trial's numbers depend on the device count only through float32 rounding.
     """
     plant = make_plant(plant_name)
     ctrl = ComplianceController()
@@ -167,7 +167,7 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
       progress: show a progress bar over the chunks.
       faults: `softforce.sensors.FaultParams` injected into every trial (default: none).
       devices: devices to shard each chunk's trials over (default ``jax.devices()``); the logs
-        do not depend on them.
+        depend on them only through float32 rounding (tests/test_collect.py).
 
     Returns:
       dict with ``t`` (s), ``z`` (m), ``fz`` (N), ``vz_cmd`` (m/s), ``contact_lost`` (bool),

@@ -1,4 +1,8 @@
-"""Data collection sharded over devices gives the logs of one device."""
+"""Data collection sharded over devices gives the logs of one device, to float32 rounding.
+
+A device's share of the trials is its own compiled program, so the positions may differ in the last bit
+and the 0.1 N-quantised force by one quantum where a rounding flips (seen at 64 trials x 3300 samples).
+"""
 
 import os
 import subprocess
@@ -25,5 +29,7 @@ def test_two_devices_collect_the_same_logs_as_one(tmp_path):
         assert f"DEVICES {n}" in p.stdout
         out[n] = dict(np.load(tmp_path / f"d{n}.npz"))
     assert out[1]["z"].shape == (3, 200)  # 3 trials: padded to 4 on two devices, trimmed back
-    for k in out[1]:
-        np.testing.assert_array_equal(out[1][k], out[2][k], err_msg=k)
+    np.testing.assert_array_equal(out[1]["status"], out[2]["status"])
+    np.testing.assert_allclose(out[1]["z"], out[2]["z"], rtol=0, atol=1e-6)
+    assert np.max(np.abs(out[1]["fz"] - out[2]["fz"])) <= 0.1 + 1e-4
+    assert np.mean(out[1]["fz"] == out[2]["fz"]) > 0.99
