@@ -30,7 +30,7 @@ import jax
 import numpy as np
 
 from softforce.data import make_dataset, synthetic_log
-from softforce.model import SpongeModel, TrainConfig, check_history, make_train, predict, train_seeds
+from softforce.model import SpongeModel, TrainConfig, check_history, make_train, predict, seeds_train_fn
 
 
 def _cpu_name() -> str:
@@ -56,12 +56,8 @@ def bench_jax(ds, train_data, val_data, epochs: int, n_seeds: int):
     train = make_train(TrainConfig(epochs=epochs), len(ytr), float(ds.y_scaler.scale))
     if n_seeds == 1:
         fn, keys = jax.jit(train), jax.random.key(0)
-    else:  # as softforce.model.train_seeds: the seed axis sharded over the devices (--host-devices on a CPU)
-        devs = jax.devices() if n_seeds % len(jax.devices()) == 0 else jax.devices()[:1]
-        mesh = jax.sharding.Mesh(np.asarray(devs), ("seed",))
-        shard = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
-        rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-        fn = jax.jit(jax.vmap(train, in_axes=(0, None, None, None, None)), in_shardings=(shard,) + (rep,) * 4)
+    else:  # softforce.model.train_seeds: the seed axis sharded over the devices (--host-devices on a CPU)
+        fn = seeds_train_fn(TrainConfig(epochs=epochs), len(ytr), n_seeds, float(ds.y_scaler.scale))
         keys = jax.random.split(jax.random.key(0), n_seeds)
     compiled = fn.lower(keys, Xtr, ytr, Xva, yva).compile()
     t1 = time.perf_counter()

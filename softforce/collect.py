@@ -138,7 +138,8 @@ def _references(cfg: CollectConfig, key) -> tr.Reference:
 
 @functools.lru_cache(maxsize=None)
 def _collect_fn(plant_name: str, devices: tuple):
-    """The jitted chunk of trials, compiled once per plant, device set and chunk shape.
+    """The jitted chunk of trials (compiled once per plant, device set and chunk shape), its trial
+    sharding and the plant.
 
     Each chunk is sharded along its trials over `devices` (the caller pads it to a multiple of
     their count); a trial's numbers depend on the device count only through float32 rounding.
@@ -156,7 +157,7 @@ def _collect_fn(plant_name: str, devices: tuple):
         out = rollout_batch(plant, params, ctrl, cparams, k, in_axes=(batch_axes(params, "contact"), None), position_ref=ref)
         return out.trace, out.status
 
-    return jax.jit(batch, in_shardings=(shared, shared) + (by_trial,) * 3), by_trial
+    return jax.jit(batch, in_shardings=(shared, shared) + (by_trial,) * 3), by_trial, plant
 
 
 def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, faults=None, devices=None) -> dict:
@@ -178,7 +179,8 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
     The module docstring's example runs a tiny collection (its jit compile takes seconds, so it is
     not repeated here).
     """
-    plant = make_plant(cfg.plant)
+    devs = tuple(jax.devices() if devices is None else devices)
+    run, by_trial, plant = _collect_fn(cfg.plant, devs)
     base = plant.default_params()
     if faults is not None:
         base = base.replace(faults=faults)
@@ -189,8 +191,6 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
     scale = 1.0 + cfg.stiffness_spread * jax.random.uniform(k_sponge, (cfg.n_trials,), minval=-1.0, maxval=1.0)
     keys = jax.random.split(k_run, cfg.n_trials)
     cparams = ComplianceParams(cfg.a_mps_per_n, cfg.kp_per_s)
-    devs = tuple(jax.devices() if devices is None else devices)
-    run, by_trial = _collect_fn(cfg.plant, devs)
     chunks = []
     starts = range(0, cfg.n_trials, cfg.chunk_trials)
     if progress:

@@ -73,6 +73,7 @@ __all__ = [
     "make_trainer",
     "make_train",
     "train_seeds",
+    "seeds_train_fn",
     "check_history",
     "shuffle_indices",
     "neural_params_from_state",
@@ -249,9 +250,10 @@ class TrainConfig:
       drop_contact_lost: drop samples flagged contact_lost from the dataset (False).
       chunk_epochs: epochs per jitted chunk in `softforce.train.run_train` (progress,
         resumption); does not change the results.
-      device: where `softforce.train.run_train` trains: ``"cpu"`` (the default: each step of
-        this small network is a few tiny kernels, faster on the host than on a GPU; timings in
-        docs/neural_model.md) or ``"default"`` (JAX's default device).
+      device: where `softforce.train.run_train` trains: ``"cpu"`` (the default: one seed of this
+        small network trains as fast on the host as on an H100, and the stage's small eager
+        operations run faster there; timings in docs/performance.md) or ``"default"`` (JAX's
+        default device).
     """
 
     epochs: int = 300
@@ -599,16 +601,21 @@ def train_seeds(config: TrainConfig, keys, X_train, y_train, X_val, y_val, *, ta
       >>> hist["val_loss"].shape
       (2, 2)
     """
+    fn = seeds_train_fn(config, int(np.shape(y_train)[0]), int(np.shape(keys)[0]), target_scale_mps, devices)
+    return fn(keys, X_train, y_train, X_val, y_val)
+
+
+def seeds_train_fn(config: TrainConfig, n_train: int, n_seeds: int, target_scale_mps: float = 1.0, devices=None):
+    """The jitted function behind `train_seeds`, ``fn(keys, X_train, y_train, X_val, y_val)``, for AOT use
+    (``fn.lower(...).compile()``); the arguments are those of `train_seeds` and `make_train`."""
     devices = list(jax.devices() if devices is None else devices)
-    n_seeds = int(np.shape(keys)[0])
     if n_seeds % len(devices):
         devices = devices[:1]
     mesh = jax.sharding.Mesh(np.asarray(devices), ("seed",))
     by_seed = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
     shared = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    train = make_train(config, int(np.shape(y_train)[0]), target_scale_mps)
-    fn = jax.jit(jax.vmap(train, in_axes=(0, None, None, None, None)), in_shardings=(by_seed,) + (shared,) * 4)
-    return fn(keys, X_train, y_train, X_val, y_val)
+    train = make_train(config, n_train, target_scale_mps)
+    return jax.jit(jax.vmap(train, in_axes=(0, None, None, None, None)), in_shardings=(by_seed,) + (shared,) * 4)
 
 
 def check_history(state: TrainState, offset: int = 0) -> None:

@@ -384,18 +384,10 @@ np.savez(sys.argv[1], val=np.asarray(hist["val_mae_mps"]), *[np.asarray(a) for a
 """
 
 
-def test_train_seeds_shards_over_devices_to_float32_rounding(tmp_path):
-    import os
-    import subprocess
-    import sys
-
+def test_train_seeds_shards_over_devices_to_float32_rounding(tmp_path, run_on_devices):
     out = {}
     for n in (1, 2):
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
-        p = subprocess.run([sys.executable, "-c", _SEEDS_SCRIPT, str(tmp_path / f"d{n}.npz")], env=env,
-                           capture_output=True, text=True, timeout=300)
-        assert p.returncode == 0, p.stderr[-3000:]
-        assert f"SHARDS {n}" in p.stdout
+        assert f"SHARDS {n}" in run_on_devices(_SEEDS_SCRIPT, n, tmp_path / f"d{n}.npz")
         out[n] = dict(np.load(tmp_path / f"d{n}.npz"))
     assert out[1]["val"].shape == (4, 3)
     for k in out[1]:

@@ -125,16 +125,13 @@ _SCRIPT = textwrap.dedent(
 )
 
 
-def _run(script, out, devices):
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
-    p = subprocess.run([sys.executable, "-c", script, str(out)], env=env, capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return [line for line in p.stdout.splitlines() if line.startswith("SHARDS")][0].split()[1:]
+def _shards(stdout):
+    return [line for line in stdout.splitlines() if line.startswith("SHARDS")][0].split()[1:]
 
 
-def test_four_devices_identical_to_one(tmp_path):
-    one = _run(_SCRIPT, tmp_path / "one", 1)
-    four = _run(_SCRIPT, tmp_path / "four", 4)
+def test_four_devices_identical_to_one(tmp_path, run_on_devices):
+    one = _shards(run_on_devices(_SCRIPT, 1, tmp_path / "one"))
+    four = _shards(run_on_devices(_SCRIPT, 4, tmp_path / "four"))
     assert one == ["1", "1", "6", "6"]  # one device: the chunk of 6 unpadded
     assert four == ["4", "4", "2", "8"]  # four devices: padded to 8, 2 rows a device
     a = (tmp_path / "one" / "results.csv").read_bytes()
