@@ -62,6 +62,7 @@ class _Command:
     config_class: type | None = None
     config_from_args: object = None
     unavailable: bool = False
+    stub: bool = False
 
 
 def _cmd_info(args) -> int:
@@ -80,12 +81,21 @@ def _cmd_info(args) -> int:
     return 0
 
 
-def _subcommands() -> list[_Command]:
-    """Every subcommand, its module imported now; a module not written yet is left out."""
+def _subcommands(only: str | None = None) -> list[_Command]:
+    """Every subcommand; with `only`, that one's module alone is imported and the others are stubs.
+
+    A stub (``stub=True``) has its name and help and no options: ``softforce --help`` lists the
+    commands and ``softforce sweep ...`` imports only `softforce.jobs.sweep`, so a command
+    starts without importing every job's dependencies (MJX, flax, matplotlib). A module not
+    written yet is left out.
+    """
     import importlib
 
     cmds = [_Command("info", "print versions, devices and the asset path", lambda p: None, _cmd_info)]
     for modname, name, help_ in COMMANDS:
+        if only is not None and name != only:
+            cmds.append(_Command(name, help_, None, None, stub=True))
+            continue
         try:
             mod = importlib.import_module(f"softforce.jobs.{modname}")
         except ModuleNotFoundError as e:
@@ -190,15 +200,23 @@ def _defer_required(p: argparse.ArgumentParser) -> None:
     p.usage = usage.replace("%", "%%")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``softforce`` parser with one subparser per subcommand."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``softforce`` parser with one subparser per subcommand.
+
+    Args:
+      command: build only this subcommand's options (the others are listed, with their help);
+        None builds them all.
+    """
     parser = _Parser(
         prog="softforce",
         description="Differentiable simulation and data-driven force control of a UR10 pressing a sponge.",
     )
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for cmd in _subcommands():
+    for cmd in _subcommands(command):
+        if cmd.stub:
+            sub.add_parser(cmd.name, help=cmd.help, description=cmd.help, add_help=False)
+            continue
         if cmd.unavailable:  # takes any arguments (no option prefix), to say what is missing
             p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help, prefix_chars="\0", add_help=False)
             cmd.add(p)
@@ -356,7 +374,7 @@ def main(argv=None) -> int:
     from ._cache import compile_stats, split_no_cache, start_cli_cache
 
     argv, no_cache = split_no_cache(list(sys.argv[1:] if argv is None else argv))  # --no-cache: see softforce._cache
-    parser = build_parser()
+    parser = build_parser(_command_of(argv))
     try:
         args = parser.parse_args(argv)
     except UsageError as e:  # a configuration field's value, in its config class's words
@@ -421,6 +439,12 @@ def main(argv=None) -> int:
     finally:
         set_command_line(None)
         set_cli_output(None)
+
+
+def _command_of(argv: list[str]) -> str:
+    """The subcommand `argv` names ("" for none or an unknown one: only the list of commands is built)."""
+    word = next((t for t in argv if not t.startswith("-")), "")
+    return word if word in {"info", *(n for _, n, _ in COMMANDS)} else ""
 
 
 def _line(e: BaseException) -> str:

@@ -81,6 +81,34 @@ def test_console_script_entry_point():
     assert r.returncode == 0, r.stderr
 
 
+_LAZY = """
+import contextlib, io, sys
+from softforce.cli import main
+with contextlib.redirect_stdout(io.StringIO()) as out:
+    try:
+        main(["--help"])
+    except SystemExit:
+        pass
+    assert main(["sweep", "--out", "x", "--print-config"]) == 0
+heavy = [m for m in ("mujoco", "matplotlib", "flax.nnx", "optax", "softforce.plants.mjx", "softforce.model")
+         + tuple(f"softforce.jobs.{j}" for j in ("reproduce", "train", "tune", "identify", "render", "calibrate"))
+         if m in sys.modules]
+print(out.getvalue())
+print("HEAVY", heavy)
+"""
+
+
+def test_a_command_imports_only_its_own_job():
+    """`softforce sweep` imports softforce.jobs.sweep and not MJX, flax.nnx, matplotlib or the other jobs;
+    ``softforce --help`` still lists every command (a fresh process: nothing imported before)."""
+    r = subprocess.run([sys.executable, "-c", _LAZY], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.strip().endswith("HEAVY []"), r.stdout[-2000:]
+    listed = " ".join(r.stdout.split())
+    for _, name, help_ in cli.COMMANDS:
+        assert name in listed and help_ in listed, name
+
+
 def test_reproduce_killed_midway_resumes_to_the_same_results(tiny_run, tmp_path):
     """SIGKILL a tiny reproduce once its first stages are done; the rerun resumes and matches an uninterrupted run."""
     import os

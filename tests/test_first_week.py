@@ -405,8 +405,8 @@ def _no_main(subcommands):
     def refuse(name):
         return lambda args: pytest.fail(f"{name} ran")
 
-    def wrapped():
-        return [dataclasses.replace(c, main=refuse(c.name)) for c in subcommands()]
+    def wrapped(*args, **kwargs):
+        return [c if c.stub else dataclasses.replace(c, main=refuse(c.name)) for c in subcommands(*args, **kwargs)]
     return wrapped
 
 

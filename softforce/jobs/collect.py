@@ -38,7 +38,7 @@ from ..control import ComplianceController, ComplianceParams
 from ..errors import UsageError, check_range
 from ..cells import DEFAULT_CELL, load_cell
 from ..plants import make_plant
-from ..plants.mjx import fast_jit
+from ..jit import fast_jit
 from ..rollout import batch_axes, rollout_batch
 from .runner import check_run_folder
 

@@ -28,7 +28,7 @@ import numpy as np
 from .. import metrics as metrics_lib
 from .. import trajectories as tr
 from ..control import ActorCriticController, FeedforwardParams, FeedforwardPIController, PIController, PIParams
-from ..plants.mjx import fast_jit
+from ..jit import fast_jit
 from ..rollout import batch_axes, rollout_batch, rollout_trials_batch
 from .study import AC_RANGES, AC_STUDY, FAILED_COST, FF_CONTROLLERS, ac_params
 

@@ -226,7 +226,7 @@ def simulate(cfg: RenderConfig = RenderConfig()) -> tuple[RenderTrace, dict]:
     import jax
 
     from ..plants import describe_status, make_plant
-    from ..plants.mjx import fast_jit
+    from ..jit import fast_jit
     from ..rollout import rollout
 
     kp, ki, source = clip_gains(cfg)

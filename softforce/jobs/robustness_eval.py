@@ -38,7 +38,7 @@ from ..contact import HystereticSponge, scaled_sponge
 from ..control import ActorCriticController
 from ..errors import UsageError
 from ..metrics import score_rollout
-from ..plants.mjx import fast_jit
+from ..jit import fast_jit
 from ..rollout import rollout, rollout_trials
 from .study import (
     AC_RANGES,

@@ -57,6 +57,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from .. import _startup, ur10
+from ..jit import cpu_compiler_options, fast_jit  # re-exported: the name the README gives
 from ..errors import UsageError, check_range
 from .base import AxisArmParams, Plant, PlantParams
 
@@ -91,11 +92,6 @@ __all__ = [
 
 _UP = (0.0, 0.0, 1.0)
 
-#: XLA's newer CPU fusion emitters compile MJX's many small fused loops into slow code: with them
-#: off, an MJX rollout on CPU runs 100-500x faster and compiles 1.5-2x faster (docs/plants.md).
-_CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
-
-
 def _user_frame_depth() -> int | None:
     """Frames up to the code that makes the plant, or None where that is softforce's (its jobs use `fast_jit`)."""
     frame, depth = sys._getframe(2), 2  # the frame that called _cpu_fast_path (MJXPlant.__init__)
@@ -120,34 +116,6 @@ def _cpu_fast_path() -> None:
 
 
 _WARNED: list = []  # not empty once the warning was given
-
-
-def cpu_compiler_options() -> dict:
-    """XLA compiler options for MJX work: the CPU ones when the default backend is the CPU, else {}.
-
-    Use as ``jax.jit(fn, compiler_options=cpu_compiler_options())`` (or `fast_jit`).
-
-    Examples:
-      >>> opts = cpu_compiler_options()
-      >>> opts == ({"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {})
-      True
-    """
-    return dict(_CPU_OPTIONS) if jax.default_backend() == "cpu" else {}
-
-
-def fast_jit(fn, **kwargs):
-    """`jax.jit` with `cpu_compiler_options` (a no-op difference off the CPU).
-
-    Args:
-      fn: the function to compile.
-      **kwargs: further `jax.jit` arguments (``static_argnums``, ``donate_argnums``, ...).
-
-    Examples:
-      >>> double = fast_jit(lambda x: 2.0 * x)
-      >>> float(double(3.0))
-      6.0
-    """
-    return jax.jit(fn, compiler_options=cpu_compiler_options(), **kwargs)
 
 
 @struct.dataclass

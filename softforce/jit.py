@@ -1,0 +1,44 @@
+"""How softforce compiles MJX-sized programs: `fast_jit` and the CPU compiler options it passes.
+
+XLA's newer CPU fusion emitters compile MJX's many small fused loops into slow code: with them off,
+an MJX rollout on a CPU runs 100-500x faster and compiles 1.5-2x faster (docs/plants.md). `fast_jit`
+passes that option per compilation, so a job gets it without changing the process's ``XLA_FLAGS``
+(`softforce._startup` sets the same flag for a whole process when JAX has not started yet).
+This module imports JAX only, not MJX: the jobs compile with it whichever plant they run.
+"""
+
+from __future__ import annotations
+
+import jax
+
+__all__ = ["cpu_compiler_options", "fast_jit"]
+
+_CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def cpu_compiler_options() -> dict:
+    """XLA compiler options for MJX work: the CPU ones when the default backend is the CPU, else {}.
+
+    Use as ``jax.jit(fn, compiler_options=cpu_compiler_options())`` (or `fast_jit`).
+
+    Examples:
+      >>> opts = cpu_compiler_options()
+      >>> opts == ({"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {})
+      True
+    """
+    return dict(_CPU_OPTIONS) if jax.default_backend() == "cpu" else {}
+
+
+def fast_jit(fn, **kwargs):
+    """`jax.jit` with `cpu_compiler_options` (a no-op difference off the CPU).
+
+    Args:
+      fn: the function to compile.
+      **kwargs: further `jax.jit` arguments (``static_argnums``, ``donate_argnums``, ...).
+
+    Examples:
+      >>> double = fast_jit(lambda x: 2.0 * x)
+      >>> float(double(3.0))
+      6.0
+    """
+    return jax.jit(fn, compiler_options=cpu_compiler_options(), **kwargs)
