@@ -68,6 +68,26 @@ def run_suite(paths, *, workers: int = 2, marker: str = "not slow", warm_dir: st
     return out
 
 
+DURATIONS = ROOT / "tests" / "scope_durations.json"
+"""Seconds per ``--dist loadscope`` scope (a module, or a class) of a recorded run: tests/conftest.py
+hands the longest scopes to the workers first, so that neither worker is left with a long one at the end."""
+
+
+def scope_of(nodeid: str) -> str:
+    """The xdist ``loadscope`` scope of a test: its module, or its class (``path::Class``)."""
+    return nodeid.split("[", 1)[0].rsplit("::", 1)[0]
+
+
+def write_durations(r: dict) -> None:
+    """Write `DURATIONS` from a report: seconds (setup + call + teardown) per scope, largest first."""
+    per: dict[str, float] = {}
+    for nodeid, t in r["tests"].items():
+        per[scope_of(nodeid)] = per.get(scope_of(nodeid), 0.0) + t["duration_s"]
+    rows = dict(sorted(((k, round(v, 1)) for k, v in per.items()), key=lambda kv: -kv[1]))
+    DURATIONS.write_text(json.dumps({"recorded": r["date"], "machine": r["machine"], "seconds": rows}, indent=1) + "\n")
+    print(f"wrote {DURATIONS.relative_to(ROOT)} ({len(rows)} scopes)")
+
+
 def print_report(r: dict, top: int = 20) -> None:
     print(f"{r['command']}")
     print(f"  {r['outcome']}  (exit {r['exit_code']})")
@@ -90,11 +110,15 @@ def main(argv=None) -> int:
     ap.add_argument("--warm", metavar="DIR", default=None, help="keep the persistent compilation cache in DIR")
     ap.add_argument("--top", type=int, default=20, help="tests and files listed")
     ap.add_argument("--out", metavar="JSON", default=None, help="also write the whole report as JSON")
+    ap.add_argument("--write-durations", action="store_true",
+                    help=f"write each scheduling scope's seconds to {DURATIONS.relative_to(ROOT)} (the suite runs the long ones first)")
     a = ap.parse_args(argv)
     r = run_suite(a.paths, workers=a.workers, marker=a.marker, warm_dir=a.warm, top=a.top)
     print_report(r, a.top)
     if a.out:
         Path(a.out).write_text(json.dumps(r, indent=1))
+    if a.write_durations:
+        write_durations(r)
     return 0 if r["exit_code"] == 0 else 1
 
 

@@ -7,6 +7,10 @@ every subprocess a test starts:
   `softforce.plants.mjx.fast_jit` passes for MJX work and ``import softforce`` sets for a process
   it starts, `softforce._startup`): the suite is nearly all XLA compilation and this halves it;
   results are bit for bit the same (tests/test_cache.py checks it on a rollout and a gradient).
+  LLVM's expensive passes are off too (``--xla_llvm_disable_expensive_passes=true``, what
+  `softforce.jit.fast_jit` passes): an MJX rollout compiles in about 20 % less time, runs as fast,
+  and gives the same bits (checked there too; XLA's lower ``xla_backend_optimization_level=0``
+  would save more but changes the bits, so it is not used).
   ``SOFTFORCE_XLA_DEFAULTS=1`` runs the suite with XLA's defaults instead.
 * One persistent compilation cache for the whole run (`softforce._cache`), in a new empty folder:
   the run starts cold, as CI does, and a program that several tests, workers or subprocesses build
@@ -27,7 +31,7 @@ import sys
 import tempfile
 import time
 
-_SUITE_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+_SUITE_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_llvm_disable_expensive_passes=true"
 if (os.environ.get("SOFTFORCE_XLA_DEFAULTS", "").strip().lower() in ("", "0", "false", "no", "off")
         and "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", "")):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_SUITE_XLA_FLAGS}".strip()
@@ -200,3 +204,34 @@ def pytest_configure(config):
               or os.environ.get(_REPORT_ENV, "") not in ("", "0"))
     if wanted and not config.pluginmanager.has_plugin("softforce-compile-report"):
         config.pluginmanager.register(_CompileReport(config), "softforce-compile-report")
+
+
+# --------------------------------------------------------------------------- the order of the run
+
+_DURATIONS = os.path.join(os.path.dirname(__file__), "scope_durations.json")
+
+
+def _scope(nodeid: str) -> str:
+    """xdist's ``loadscope`` unit of a test: its module, or its class (benchmarks/bench_suite.py's `scope_of`)."""
+    return nodeid.split("[", 1)[0].rsplit("::", 1)[0]
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """The longest scopes first (tests/scope_durations.json, written by ``bench_suite.py --write-durations``).
+
+    Under ``-n 2 --dist loadscope --no-loadscope-reorder`` (pyproject.toml) a free worker takes the next
+    scope in this order, so the long ones start early and the short ones fill in at the end: with
+    xdist's own order (by number of tests) the two one-test docs classes of about a minute ran last,
+    on one worker, while the other had finished. A scope not recorded counts as a medium one; the
+    tests of a scope keep their order.
+    """
+    try:
+        with open(_DURATIONS, encoding="utf-8") as f:
+            seconds = json.load(f)["seconds"]
+    except (OSError, ValueError, KeyError):
+        return
+    medium = sorted(seconds.values())[len(seconds) // 2] if seconds else 0.0
+    first = {}
+    for i, item in enumerate(items):
+        first.setdefault(_scope(item.nodeid), i)
+    items.sort(key=lambda it: (-seconds.get(_scope(it.nodeid), medium), first[_scope(it.nodeid)]))

@@ -111,9 +111,11 @@ def test_a_changed_plant_parameter_recompiles_and_a_warm_run_matches_the_cold_on
     np.testing.assert_array_equal(f_warm, f_cold)
 
 
-def test_the_suites_xla_flag_changes_no_bits():
-    """The suite (tests/conftest.py) and softforce (`softforce._startup`) compile with the CPU fusion emitters
-    off; XLA's default gives the same bits on a closed-loop rollout and its gradient."""
+@pytest.mark.parametrize("option", ["xla_cpu_use_fusion_emitters", "xla_llvm_disable_expensive_passes"])
+def test_the_suites_xla_flag_changes_no_bits(option):
+    """The suite (tests/conftest.py), softforce (`softforce._startup`) and its jobs (`softforce.jit.fast_jit`)
+    compile with the CPU fusion emitters off and LLVM's expensive passes off; XLA's defaults give the same
+    bits on a closed-loop rollout and its gradient."""
     import jax.numpy as jnp
 
     from softforce.contact import default_sponge
@@ -130,8 +132,8 @@ def test_the_suites_xla_flag_changes_no_bits():
         out = rollout(plant, smooth, PIController(), PIParams(*gains), k, force_ref=ref)
         return jnp.mean(jnp.square(out.trace.force_ref_n - out.trace.force_n))
 
-    def run(emitters):
-        opts = {"xla_cpu_use_fusion_emitters": emitters}
+    def run(value):
+        opts = {option: value}
         trace = jax.jit(lambda k: rollout(plant, params, PIController(), PIParams(1e-3, 1e-2), k, force_ref=ref).trace,
                         compiler_options=opts)(key)
         grad = jax.jit(jax.grad(cost), compiler_options=opts)((1e-3, 1e-2), key)
