@@ -113,3 +113,24 @@ def test_cli_identify_from_csv(tmp_path, capsys):
 def test_bad_config(kwargs, match):
     with pytest.raises(UsageError, match=match):
         IdentifyConfig(**kwargs)
+
+
+def test_a_second_log_of_the_same_shape_compiles_nothing():
+    """The fit's programs take the log as arguments (no constants baked in): the next log of the same
+    shape and sample rate compiles nothing, and the fit is the same, bit for bit, once every compiled
+    program is dropped and built again."""
+    import jax
+
+    from softforce._cache import compile_stats
+
+    cfg = IdentifyConfig(law="kelvin_voigt", adam_steps=10, lbfgs_steps=10)
+    law = contact.KelvinVoigt(stiffness_n_per_m=2000.0, damping_ns_per_m=40.0)
+    first, second = (simulated_log(law, n_trials=2, n_samples=300, seed=s) for s in (11, 12))
+    identify(first, cfg)
+    before = compile_stats()
+    reused = identify(second, cfg)
+    assert (compile_stats() - before).programs == 0
+    jax.clear_caches()
+    fresh = identify(second, cfg)
+    assert reused.params == fresh.params and reused.loss_history == fresh.loss_history
+    assert reused.std_errors == fresh.std_errors

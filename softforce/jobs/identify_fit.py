@@ -17,6 +17,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import jax
@@ -281,9 +282,104 @@ def identify(log, cfg, *, init: dict | None = None, progress: bool = False) -> I
         return _identify(log, cfg, init, progress)
 
 
-def _identify(log, cfg, init, progress: bool) -> IdentifyResult:
+# The fit's programs. The log's arrays are arguments (not constants baked into the program), so
+# the next log of the same shape and sample period runs the programs already compiled (in this
+# process, or from the persistent cache), and a long log does not make XLA constant-fold it.
+
+
+def _residual(law_name: str, dt: float, th, u_d0, z, fz):
+    law, d0 = _from_theta(law_name, th | {"u_d0": u_d0})
+    return predict_force(law, z, d0, dt) - fz
+
+
+def _masked_mse(r, m):
+    return jnp.sum(jnp.where(m, r * r, 0.0)) / jnp.maximum(jnp.sum(m), 1)
+
+
+def _loss(law_name, dt, th, u_d0, z, fz, m):
+    """The fit's loss: the force MSE (N^2) over the samples of mask `m`."""
+    return _masked_mse(_residual(law_name, dt, th, u_d0, z, fz), m)
+
+
+def _split_u(t):
+    return {k: v for k, v in t.items() if k != "u_d0"}, t["u_d0"]
+
+
+def _objective(law_name, dt, fit_d0, u_fixed, z, fz, m):
+    """The L-BFGS objective of the fitted parameters (the preload among them when `fit_d0`)."""
+    if fit_d0:
+        return lambda t: _loss(law_name, dt, *_split_u(t), z, fz, m)
+    return lambda t: _loss(law_name, dt, t, u_fixed, z, fz, m)
+
+
+_STATIC = ("law_name", "dt")
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _loss_j(th, u_d0, z, fz, m, *, law_name, dt):
+    return _loss(law_name, dt, th, u_d0, z, fz, m)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _loss_grid(th, u_grid, z, fz, m, *, law_name, dt):
+    return jax.vmap(lambda u: _loss(law_name, dt, th, u, z, fz, m))(u_grid)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _rmses(th, u_d0, z, fz, fit, hold, *, law_name, dt):
+    r = _residual(law_name, dt, th, u_d0, z, fz)
+    return jnp.sqrt(_masked_mse(r, fit)), jnp.sqrt(_masked_mse(r, hold))
+
+
+@functools.lru_cache(maxsize=None)
+def _adam(lr: float, steps: int):
     import optax
 
+    return optax.adam(optax.cosine_decay_schedule(lr, steps, 0.1))
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC + ("lr", "steps"))
+def _adam_step(th, st, u, z, fz, m, *, law_name, dt, lr, steps):
+    import optax
+
+    v, g = jax.value_and_grad(lambda t: _loss(law_name, dt, t, u, z, fz, m))(th)
+    upd, st = _adam(lr, steps).update(g, st, th)
+    return optax.apply_updates(th, upd), st, v
+
+
+@functools.lru_cache(maxsize=None)
+def _lbfgs():
+    import optax
+
+    return optax.lbfgs()
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC + ("fit_d0",))
+def _lbfgs_step(x, st, u_fixed, z, fz, m, *, law_name, dt, fit_d0):
+    import optax
+
+    obj = _objective(law_name, dt, fit_d0, u_fixed, z, fz, m)
+    v, g = optax.value_and_grad_from_state(obj)(x, state=st)
+    upd, st = _lbfgs().update(g, st, x, value=v, grad=g, value_fn=obj)
+    return optax.apply_updates(x, upd), st, v
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC + ("fit_d0",))
+def _objective_j(x, u_fixed, z, fz, m, *, law_name, dt, fit_d0):
+    return _objective(law_name, dt, fit_d0, u_fixed, z, fz, m)(x)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC + ("fit_d0",))
+def _jacobian(t, u_fixed, z, fz, *, law_name, dt, fit_d0):
+    """d residual / d t (N per unit of each fitted parameter), every sample: a dict of (J * T, *leaf) arrays."""
+    def residual(t):
+        th, u = _split_u(t) if fit_d0 else (t, u_fixed)
+        return _residual(law_name, dt, th, u, z, fz).ravel()
+
+    return jax.jacfwd(residual)(t)
+
+
+def _identify(log, cfg, init, progress: bool) -> IdentifyResult:
     from .progress import bar as progress_bar
 
     t_start = time.perf_counter()
@@ -310,24 +406,9 @@ def _identify(log, cfg, init, progress: bool) -> IdentifyResult:
     theta0 = _to_theta(cfg.law, p0)
     fit_d0 = source == "fit"
     u_start = theta0.pop("u_d0")
+    static = {"law_name": cfg.law, "dt": dt}
 
-    def residual(th, u_d0):
-        law, d0_ = _from_theta(cfg.law, th | {"u_d0": u_d0})
-        return predict_force(law, z, d0_, dt) - fz
-
-    def masked_mse(r, m):
-        return jnp.sum(jnp.where(m, r * r, 0.0)) / jnp.maximum(jnp.sum(m), 1)
-
-    def loss(th, u_d0):
-        return masked_mse(residual(th, u_d0), fit_j)
-
-    @jax.jit
-    def rmses(th, u_d0):
-        r = residual(th, u_d0)
-        return jnp.sqrt(masked_mse(r, fit_j)), jnp.sqrt(masked_mse(r, hold_j))
-
-    loss_j = jax.jit(loss)
-    l0 = float(loss_j(theta0, u_start))
+    l0 = float(_loss_j(theta0, u_start, z, fz, fit_j, **static))
     if not np.isfinite(l0):
         raise SoftforceError("the loss is not finite at the starting parameters; check the log's units (m, N)")
     history = []
@@ -343,75 +424,51 @@ def _identify(log, cfg, init, progress: bool) -> IdentifyResult:
     # 1. Adam on the law's parameters, the preload held at its start.
     th, u = theta0, u_start
     if cfg.adam_steps:
-        adam = optax.adam(optax.cosine_decay_schedule(cfg.adam_lr, cfg.adam_steps, 0.1))
-
-        @jax.jit
-        def adam_step(th, st, u):
-            v, g = jax.value_and_grad(loss)(th, u)
-            upd, st = adam.update(g, st, th)
-            return optax.apply_updates(th, upd), st, v
-
-        st = adam.init(th)
+        adam = {"lr": float(cfg.adam_lr), "steps": int(cfg.adam_steps)}
+        st = _adam(**adam).init(th)
         for _ in range(cfg.adam_steps):
-            new, st, v = adam_step(th, st, u)
+            new, st, v = _adam_step(th, st, u, z, fz, fit_j, **static, **adam)
             keep(v, th, u)
             th = new
             bar.update(1)
-        keep(loss_j(th, u), th, u)
+        keep(_loss_j(th, u, z, fz, fit_j, **static), th, u)
         _, th, u = best
     # 2. The preload: the best of a log grid with those parameters (its gradient vanishes
     #    wherever the model keeps contact, so descent alone can stall on a too-deep preload).
     if fit_d0:
         d = np.r_[np.geomspace(1e-3, 3e-2, 30), MAX_PRELOAD_DEPTH_M / (1.0 + np.exp(-float(u)))]
         cand = jnp.asarray(np.log(d / (MAX_PRELOAD_DEPTH_M - d)))
-        losses = np.asarray(jax.jit(jax.vmap(loss, in_axes=(None, 0)))(th, cand))
+        losses = np.asarray(_loss_grid(th, cand, z, fz, fit_j, **static))
         u = cand[int(np.nanargmin(losses))]
         keep(np.nanmin(losses), th, u)
     # 3. L-BFGS on everything fitted.
     if cfg.lbfgs_steps:
-        if fit_d0:
-            def obj(t):
-                return loss({k: v for k, v in t.items() if k != "u_d0"}, t["u_d0"])
-
-            x = th | {"u_d0": u}
-            split = lambda t: ({k: v for k, v in t.items() if k != "u_d0"}, t["u_d0"])  # noqa: E731
-        else:
-            u_fixed = u
-
-            def obj(t):
-                return loss(t, u_fixed)
-
-            x = th
-            split = lambda t: (t, u_fixed)  # noqa: E731
-        lbfgs = optax.lbfgs()
-        vg = optax.value_and_grad_from_state(obj)
-
-        @jax.jit
-        def lbfgs_step(x, st):
-            v, g = vg(x, state=st)
-            upd, st = lbfgs.update(g, st, x, value=v, grad=g, value_fn=obj)
-            return optax.apply_updates(x, upd), st, v
-
-        st = lbfgs.init(x)
+        x = th | {"u_d0": u} if fit_d0 else th
+        u_fixed = u
+        split = _split_u if fit_d0 else (lambda t: (t, u_fixed))
+        st = _lbfgs().init(x)
         for _ in range(cfg.lbfgs_steps):
-            new, st, v = lbfgs_step(x, st)
+            new, st, v = _lbfgs_step(x, st, u_fixed, z, fz, fit_j, **static, fit_d0=fit_d0)
             keep(v, *split(x))
             if not np.isfinite(float(v)):
                 break
             x = new
             bar.update(1)
-        keep(jax.jit(obj)(x), *split(x))
+        keep(_objective_j(x, u_fixed, z, fz, fit_j, **static, fit_d0=fit_d0), *split(x))
     bar.close()
     _, th, u = best
     law, d0_fit = _from_theta(cfg.law, th | {"u_d0": u})
-    r_fit, r_hold = (float(v) for v in rmses(th, u))
-    i_fit, i_hold = (float(v) for v in rmses(theta0, u_start))
+    r_fit, r_hold = (float(v) for v in _rmses(th, u, z, fz, fit_j, hold_j, **static))
+    i_fit, i_hold = (float(v) for v in _rmses(theta0, u_start, z, fz, fit_j, hold_j, **static))
     fit_idx = np.flatnonzero(fit.ravel())
-    if fit_d0:
-        std = _std_errors(cfg.law, th | {"u_d0": u},
-                          lambda t: residual({k: v for k, v in t.items() if k != "u_d0"}, t["u_d0"]).ravel()[fit_idx], r_fit**2)
-    else:
-        std = _std_errors(cfg.law, th, lambda t: residual(t, u).ravel()[fit_idx], r_fit**2)
+    t_fit = th | {"u_d0": u} if fit_d0 else th
+
+    def jacobian():
+        jac = _jacobian(t_fit, u, z, fz, **static, fit_d0=fit_d0)
+        cols = [np.asarray(leaf, np.float64).reshape(leaf.shape[0], -1) for leaf in jax.tree_util.tree_leaves(jac)]
+        return np.concatenate(cols, axis=1)[fit_idx]  # the order of ravel_pytree(t_fit)
+
+    std = _std_errors(cfg.law, t_fit, jacobian, r_fit**2)
     return IdentifyResult(
         law=jax.tree_util.tree_map(np.asarray, law),
         params=_physical(cfg.law, law, d0_fit),
@@ -433,13 +490,16 @@ _THETA_NAMES = {"u_d0": "preload_depth_m", "log_k_eq": "k_eq_n_per_m", "log_k_br
                 "log_f_ref": "force_at_5mm_n", "u_exponent": "exponent", "log_d": "damping_s_per_m"}
 
 
-def _std_errors(law_name: str, th: dict, residual_fn, sigma2: float):
-    """Gauss-Newton standard errors per parameter (see `IdentifyResult.std_errors`), or None on failure."""
+def _std_errors(law_name: str, th: dict, jacobian, sigma2: float):
+    """Gauss-Newton standard errors per parameter (see `IdentifyResult.std_errors`), or None on failure.
+
+    `jacobian()` gives the fitted samples' residual Jacobian in the order of ``ravel_pytree(th)``.
+    """
     from jax.flatten_util import ravel_pytree
 
-    flat, unravel = ravel_pytree(th)
+    _, unravel = ravel_pytree(th)
     try:
-        J = np.asarray(jax.jit(jax.jacfwd(lambda v: residual_fn(unravel(v))))(flat), np.float64)
+        J = np.asarray(jacobian(), np.float64)
         norms = np.linalg.norm(J, axis=0)
         cov = sigma2 * np.linalg.pinv(J.T @ J)
     except Exception:  # noqa: BLE001 - a diagnostic; the fit stands without it
