@@ -94,6 +94,9 @@ def print_report(r: dict, top: int = 20) -> None:
     print(f"  wall {r['wall_s']:.1f} s; tests {r['test_s']:.1f} s wall, {r['test_cpu_s']:.1f} s CPU; load average "
           f"{r['load_before'][0]:.1f} before, {r['load_after'][0]:.1f} after ({r['machine']}); {r['cache']}")
     print(f"  compilation: {r['compile_s']:.1f} s, {r['compiles']} programs, {r['cache_hits']} from the run's persistent cache")
+    for nodeid, t in r["tests"].items():
+        if t.get("failure"):
+            print(f"\n  FAILED {nodeid}:\n" + "\n".join("    " + line for line in t["failure"].splitlines()[-25:]))
     print(f"\n{'wall s':>7} {'cpu s':>7} {'programs':>8} {'compile s':>9}  slowest tests")
     for nodeid, t in sorted(r["tests"].items(), key=lambda kv: -kv[1]["duration_s"])[:top]:
         print(f"{t['duration_s']:7.1f} {t['cpu_s']:7.1f} {t['compiles']:8d} {t['compile_s']:9.1f}  {nodeid}")

@@ -77,6 +77,41 @@ def run_on_devices():
     return _run_on_devices
 
 
+TINY_STUDY_ARGS = ("--scale", "tiny")
+"""The options of the suite's one tiny study run (`tiny_study`)."""
+
+
+@pytest.fixture(scope="session")
+def tiny_study(tmp_path_factory):
+    """A finished ``softforce reproduce --scale tiny`` run, made once for the whole run (both xdist workers).
+
+    The first worker to ask runs it, in this process, into the run's shared temporary folder; the
+    other waits on a file lock and reads it. Treat it as read-only: copy it (`copy_of_tiny_study`)
+    to resume or change it. tests/test_cli.py checks what it holds; the docs' first-run pages start
+    from a copy, so their ``softforce reproduce`` resumes it instead of computing it again.
+    """
+    from filelock import FileLock
+
+    from softforce.cli import main
+
+    root = tmp_path_factory.getbasetemp().parent  # shared by the workers of one run
+    out = root / "tiny_study"
+    with FileLock(str(root / "tiny_study.lock")):
+        if not (out / "results.json").exists():
+            shutil.rmtree(out, ignore_errors=True)
+            assert main(["reproduce", "--out", str(out), *TINY_STUDY_ARGS, "--no-progress"]) == 0
+    return out
+
+
+@pytest.fixture
+def copy_of_tiny_study(tiny_study):
+    """`copy_of_tiny_study(dest)`: copy the shared tiny study run to `dest` (a new folder); `dest`."""
+    def copy(dest):
+        shutil.copytree(tiny_study, dest, ignore=shutil.ignore_patterns(".softforce.lock"))
+        return dest
+    return copy
+
+
 # --------------------------------------------------------------------------- the compile report
 
 
@@ -141,6 +176,8 @@ class _CompileReport:
         t["worker"] = getattr(getattr(node, "gateway", None), "id", None) or "main"
         if report.failed or (report.skipped and t["outcome"] == "passed"):
             t["outcome"] = report.outcome
+        if report.failed:  # what failed, for bench_suite.py's JSON
+            t["failure"] = str(report.longrepr)[-3000:]
         for key, value in report.user_properties:
             if key == "softforce_compile":
                 t["compiles"] += value[0]

@@ -2,6 +2,7 @@
 generated from the config dataclasses (every field an option, help from the docstring, --config, --print-config)."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -32,9 +33,10 @@ def test_collect_bad_config_exit_2(tmp_path, capsys):
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
+def tiny_run(tmp_path_factory, tiny_study):
+    """A copy of the suite's tiny study run (tests/conftest.py), which these tests may resume in place."""
     out = tmp_path_factory.mktemp("repro") / "study"
-    assert main(["reproduce", "--out", str(out), "--scale", "tiny"]) == 0
+    shutil.copytree(tiny_study, out, ignore=shutil.ignore_patterns(".softforce.lock"))
     return out
 
 

@@ -467,9 +467,17 @@ def _blocks(page_list):
 
 
 class TestFirstRunPages:
-    def test_run_at_a_small_scale(self, tmp_path, monkeypatch):
-        """README, getting started and the tune how-to (which uses the study's model), in order, in one folder."""
+    def test_run_at_a_small_scale(self, tmp_path, monkeypatch, copy_of_tiny_study):
+        """README, getting started and the tune how-to (which uses the study's model), in order, in one folder.
+
+        ``runs/study`` starts as a copy of the suite's tiny study run (tests/conftest.py `tiny_study`:
+        ``softforce reproduce --scale tiny``, the README's command with this page's test args), so the
+        README's command resumes it (its stages "done earlier", its report written again) rather than
+        compute it twice in one suite; tests/test_cli.py checks that run itself. A README command with
+        other settings is refused there as "another run", and fails this test.
+        """
         monkeypatch.chdir(tmp_path)
+        copy_of_tiny_study(tmp_path / "runs" / "study")
         run_pages(groups()["first-run"], tmp_path)
 
 
