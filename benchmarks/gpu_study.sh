@@ -3,9 +3,10 @@
 # reproduce --scale paper cold, then warm (the persistent compilation cache, a new output folder: study cell
 # only), then the actor-critic variants with the paper budget (1024 candidates, 8 tuning seeds, 32 held-out
 # seeds), and for the study cell the 1000-agent population.
-# Usage on the device: bash benchmarks/gpu_study.sh OUT_DIR CELL
+# Usage on the device: bash benchmarks/gpu_study.sh OUT_DIR CELL [cache]
+# With "cache": only the cold and warm reproduce runs, then benchmarks/bench_reproduce.py (compilation per stage).
 set -uo pipefail
-OUT=${1:?output folder}; CELL=${2:-study}
+OUT=${1:?output folder}; CELL=${2:-study}; MODE=${3:-all}
 export PYTHONUNBUFFERED=1 SOFTFORCE_CACHE_DIR=${SOFTFORCE_CACHE_DIR:-/tmp/sfcache}
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$OUT/timings.txt" 2>&1
@@ -30,6 +31,11 @@ for d in (a, b):
     d.pop("timings_s", None)
 print("warm_equals_cold", a == b)
 PY
+fi
+if [ "$MODE" = cache ]; then
+  grep -h "compilation:" /tmp/paper_${CELL}_cold.log /tmp/paper_${CELL}_warm.log >> "$OUT/timings.txt" 2>/dev/null
+  run "stages_$CELL" python benchmarks/bench_reproduce.py --scale paper --out "/tmp/stages_$CELL" --json "$OUT/stages_$CELL.json"
+  exit 0
 fi
 run "variants_$CELL" $SF ac-variants --from "/tmp/paper_$CELL" --out "/tmp/var_$CELL" --n-candidates 1024 --tune-seeds 8 --eval-seeds 32
 cp "/tmp/var_$CELL/results.json" "$OUT/var_${CELL}_results.json"; cp "/tmp/var_$CELL/variants.md" "$OUT/var_${CELL}.md"
