@@ -33,7 +33,10 @@ from softforce.cli import main
 # softforce.jobs.<module>.<saver> (the function that writes one chunk atomically) and printing SAVED.
 _PAUSING = textwrap.dedent(
     """
-    import importlib, sys, time
+    import importlib, signal, sys, time
+    # Ctrl-C as at a terminal, even where this test runs in the background (an `&` job of a shell
+    # starts with SIGINT ignored, and Python then keeps it ignored in every process below).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     module, saver = sys.argv[1], sys.argv[2]
     m = importlib.import_module(f"softforce.jobs.{module}")
     real = getattr(m, saver)
