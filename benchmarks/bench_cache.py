@@ -35,8 +35,9 @@ COMMANDS = {
               "--steps", "1100", "--chunk-size", "16", "--no-progress", "--no-plots"],
     "tune": ["tune", "--steps", "300", "--iterations", "5", "--batch", "1", "--gradient-seeds", "2", "--no-progress"],
     "reproduce": ["reproduce", "--scale", "tiny"],
+    "reproduce-cpu": ["reproduce"],
 }
-"""The commands measured (``--out DIR`` is added), small enough for a 2-core CPU."""
+"""The commands measured (``--out DIR`` is added), small enough for a 2-core CPU (``reproduce-cpu``: the default run)."""
 
 _LINE = re.compile(r"compilation: ([0-9.]+) s \((\d+) programs, (\d+) from the cache\)")
 _TIMINGS = ("timings_s", "wall_s", "compile_s")
@@ -44,6 +45,7 @@ _TIMINGS = ("timings_s", "wall_s", "compile_s")
 
 def _results(name: str, out: Path):
     """What a run computed, less its timings: to compare a warm run with its cold one."""
+    name = name.split("-")[0]
     if name == "sweep":
         return (out / "results.csv").read_bytes()
     doc = json.loads((out / ("tuned.json" if name == "tune" else "results.json")).read_text())
