@@ -159,3 +159,29 @@ def test_a_failed_actor_critic_is_never_reproduced():
     assert f["ac_best_sinusoid"]["verdict"] == "not reproduced"
     assert f["ac_fastest_step"]["verdict"] == "not reproduced"
     assert f["ac_least_degraded"]["verdict"] == "inconclusive"
+
+
+def test_another_cell_reuses_the_evaluation_programs_and_gets_its_own_answer():
+    """The evaluation's programs take the cell's plant parameters as an argument: a run on another cell
+    compiles nothing new, and its numbers are that cell's (a rollout with them baked in agrees)."""
+    from softforce._cache import compile_stats
+    from softforce.jobs.evaluate import protocol_check_fn
+
+    plant = sf.AxisPlant()
+    ref = tr.study_force_reference("sinusoid", "old", n_samples=N)
+    keys = jax.random.split(jax.random.key(5), 2)
+    kp, ki = jnp.asarray(3.7e-3), jnp.asarray(3.7e-2)
+    got = {}
+    for name in ("study", "ideal"):
+        before = compile_stats()
+        got[name] = np.asarray(protocol_check_fn(plant, load_cell(name), 2)(kp, ki, ref, keys)[0])
+        spent = compile_stats() - before
+    assert spent.programs == 0  # the ideal cell ran the study cell's program
+    ideal = load_cell("ideal")
+    pp = ideal.plant_params()
+    refs = jax.tree_util.tree_map(lambda a: jnp.stack([a] * 2), ref)
+    baked = jax.jit(jax.vmap(lambda k: sf.rollout_trials(plant, pp, sf.PIController(), sf.PIParams(kp, ki), k, force_refs=refs,
+                                                         rest_s=ideal.rest_between_trials_s).trace))(keys)
+    want = np.asarray(jnp.mean((baked.force_n - baked.force_ref_n) ** 2, axis=-1))
+    np.testing.assert_allclose(got["ideal"], want, rtol=1e-3)
+    assert not np.allclose(got["ideal"], got["study"], rtol=0.1)  # the cells differ, and so do the numbers

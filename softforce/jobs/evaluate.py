@@ -4,8 +4,9 @@ Every function here builds one jitted program that runs many *cases* (a controll
 or hyperparameters and a reference) times many seeds as one `softforce.rollout.rollout_batch` /
 `rollout_trials_batch` (the vmap inside the time scan, fast to trace on MJX), and scores each
 rollout on the device with `softforce.metrics.score_rollout`, so a paper-scale search never moves
-traces to the host. The programs are cached per (plant, cell, ...), so the tuning, the evaluation
-and the protocol check of one run compile each program once.
+traces to the host. The programs are cached per plant and shape, and take the cell's plant
+parameters as an argument, so the tuning, the evaluation and the protocol check of one run compile
+each program once, and a run on another cell (or a cell with a parameter changed) reuses them.
 
 Examples:
   >>> from softforce.cells import load_cell
@@ -78,13 +79,18 @@ def fixed_cases_fn(plant, cell, keep_trace: bool, shared: bool = False):
       shared: the feedforward weight and the reference are one for all cases (a search).
 
     Returns:
-      A jitted ``cases(kp, ki, ffw, refs, ff, keys) -> (scores (C, S, ...), trace or None)``.
+      ``cases(kp, ki, ffw, refs, ff, keys) -> (scores (C, S, ...), trace or None)``: a jitted program with
+      the cell's plant parameters bound as its first argument.
     """
+    return functools.partial(_fixed_program(plant, keep_trace, shared), _cell_params(plant, cell))
+
+
+@functools.lru_cache(maxsize=None)
+def _fixed_program(plant, keep_trace: bool, shared: bool):
     ctrl = FeedforwardPIController()
-    pp = cell.plant_params(plant.default_params())
     _onsets()
 
-    def cases(kp, ki, ffw, refs, ff, keys):
+    def cases(pp, kp, ki, ffw, refs, ff, keys):
         n_cases, n_seeds = kp.shape[0], keys.shape[0]
         batched = ("kp_mps_per_n", "ki_mps_per_ns") + (() if shared else ("ff_scale",))
         params = FeedforwardParams(kp_mps_per_n=kp, ki_mps_per_ns=ki, neural=ff["neural"], filter=ff["filter"], ff_scale=ffw)
@@ -114,15 +120,20 @@ def ac_cases_fn(plant, cell, n_train: int, keep_trace: bool, shared: bool = Fals
       controller: the `ActorCriticController` (its static options select a variant).
 
     Returns:
-      A jitted ``cases(c, train_refs, eval_refs, keys) -> (scores, trace or None, episode_mse)``:
+      ``cases(c, train_refs, eval_refs, keys) -> (scores, trace or None, episode_mse)`` (jitted, the cell's
+      plant parameters bound):
       scores of the last episode (C, S, ...), and every episode's MSE (C, S, n_train + 1), the
       learning curve.
     """
-    pp = cell.plant_params(plant.default_params())
-    rest_s = cell.rest_between_trials_s
+    program = _ac_program(plant, float(cell.rest_between_trials_s), n_train, keep_trace, shared, controller)
+    return functools.partial(program, _cell_params(plant, cell))
+
+
+@functools.lru_cache(maxsize=None)
+def _ac_program(plant, rest_s: float, n_train: int, keep_trace: bool, shared: bool, controller: ActorCriticController):
     _onsets()
 
-    def cases(c, train_refs, eval_refs, keys):
+    def cases(pp, c, train_refs, eval_refs, keys):
         n_cases, n_seeds = next(iter(c.values())).shape[0], keys.shape[0]
         per = _per_env(c, n_seeds)
         extra = {k: per[k] for k in ("actor_w", "lr_boost", "decay_samples") if k in per}
@@ -152,19 +163,30 @@ def protocol_check_fn(plant, cell, n_trials: int):
     MSE of a fresh rollout, within the seeds' spread.
 
     Returns:
-      A jitted ``check(kp, ki, ref, keys) -> (trial_mse (S, n_trials), trial_failed (S, n_trials))``.
+      ``check(kp, ki, ref, keys) -> (trial_mse (S, n_trials), trial_failed (S, n_trials))`` (jitted, the
+      cell's plant parameters bound).
     """
-    pp = cell.plant_params(plant.default_params())
-    ctrl = PIController()
-    rest_s = cell.rest_between_trials_s
+    return functools.partial(_protocol_program(plant, float(cell.rest_between_trials_s), n_trials), _cell_params(plant, cell))
 
-    def check(kp, ki, ref, keys):
+
+@functools.lru_cache(maxsize=None)
+def _protocol_program(plant, rest_s: float, n_trials: int):
+    ctrl = PIController()
+
+    def check(pp, kp, ki, ref, keys):
         params = PIParams(kp, ki)
         refs = jax.tree_util.tree_map(lambda a: jnp.stack([a] * n_trials), ref)
         multi = rollout_trials_batch(plant, pp, ctrl, params, keys, force_refs=refs, rest_s=rest_s)
         return jnp.mean((multi.trace.force_n - multi.trace.force_ref_n) ** 2, axis=-1), multi.status != 0
 
     return fast_jit(check)
+
+
+def _cell_params(plant, cell):
+    """The cell's plant parameters, an argument of the programs above (not a constant in them): the
+    programs of one plant serve every cell with the same structure, so a run on another cell, or on
+    a cell with one parameter changed, compiles nothing new (tests/test_study.py)."""
+    return cell.plant_params(plant.default_params())
 
 
 def stack_refs(refs):
