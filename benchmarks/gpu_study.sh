@@ -4,7 +4,8 @@
 # only), then the actor-critic variants with the paper budget (1024 candidates, 8 tuning seeds, 32 held-out
 # seeds), and for the study cell the 1000-agent population.
 # Usage on the device: bash benchmarks/gpu_study.sh OUT_DIR CELL [cache]
-# With "cache": only the cold and warm reproduce runs, then benchmarks/bench_reproduce.py (compilation per stage).
+# With "cache": only the cold and warm reproduce runs, then benchmarks/bench_reproduce.py (compilation per stage);
+# with "warm": only the cold and warm reproduce runs.
 set -uo pipefail
 OUT=${1:?output folder}; CELL=${2:-study}; MODE=${3:-all}
 export PYTHONUNBUFFERED=1 SOFTFORCE_CACHE_DIR=${SOFTFORCE_CACHE_DIR:-/tmp/sfcache}
@@ -32,8 +33,9 @@ for d in (a, b):
 print("warm_equals_cold", a == b)
 PY
 fi
-if [ "$MODE" = cache ]; then
+if [ "$MODE" = cache ] || [ "$MODE" = warm ]; then
   grep -h "compilation:" /tmp/paper_${CELL}_cold.log /tmp/paper_${CELL}_warm.log >> "$OUT/timings.txt" 2>/dev/null
+  [ "$MODE" = warm ] && exit 0
   run "stages_$CELL" python benchmarks/bench_reproduce.py --scale paper --out "/tmp/stages_$CELL" --json "$OUT/stages_$CELL.json"
   exit 0
 fi
