@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import jax
 
-__all__ = ["cpu_compiler_options", "fast_jit"]
+__all__ = ["BoundJit", "cpu_compiler_options", "fast_jit"]
 
 _CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_llvm_disable_expensive_passes": True}
 
@@ -44,3 +44,27 @@ def fast_jit(fn, **kwargs):
       6.0
     """
     return jax.jit(fn, compiler_options=cpu_compiler_options(), **kwargs)
+
+
+class BoundJit:
+    """A jitted ``fn(*args, base)`` with its last argument bound: call it and `lower` it as a function of ``*args``.
+
+    The jobs bind the cell's plant parameters this way, so that they are an argument of the compiled
+    program rather than constants in it: the same program (in this process, or from the persistent
+    compilation cache) then serves every cell, and a changed parameter compiles nothing new.
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> scaled = BoundJit(jax.jit(lambda x, base: base * x), jnp.float32(3.0))
+      >>> float(scaled(2.0)), scaled.lower(2.0).compile() is not None
+      (6.0, True)
+    """
+
+    def __init__(self, fn, base):
+        self.fn, self.base = fn, base
+
+    def __call__(self, *args):
+        return self.fn(*args, self.base)
+
+    def lower(self, *args):
+        return self.fn.lower(*args, self.base)

@@ -57,6 +57,30 @@ def test_gradient_statistics_over_seeds():
         assert np.isfinite(s[k]["mean"]) and s[k]["std"] > 0 and s[k]["snr"] > 0
 
 
+def test_a_changed_cell_reuses_the_compiled_gradient_and_gets_its_own(tmp_path):
+    """The cell's plant parameters are an argument of tune's programs: statistics on the study cell with a
+    stiffer sponge run the study cell's program (nothing compiled), and give that cell's numbers."""
+    import dataclasses
+
+    from softforce._cache import compile_stats
+    from softforce.cells import load_cell
+
+    cfg = TuneConfig(sensors="noisy", n_steps=100, stiffness_range=(0.8, 1.25))  # the statistics test's program
+    study = gradient_statistics(cfg, initial_theta(cfg), n_seeds=2)
+    cell = load_cell("study").to_dict()
+    cell["name"], cell["sponge"]["k_eq_n_per_m"] = "stiffer", 2.0 * cell["sponge"]["k_eq_n_per_m"]
+    (tmp_path / "stiffer.json").write_text(json.dumps(cell))
+    stiffer = dataclasses.replace(cfg, cell=str(tmp_path / "stiffer.json"))
+    before = compile_stats()
+    got = gradient_statistics(stiffer, initial_theta(stiffer), n_seeds=2)
+    spent = compile_stats() - before
+    assert spent.programs == spent.cache_hits, spent  # nothing compiled: the study cell's program ran
+    assert got["cost_mean"] != study["cost_mean"]
+    baked = jax.jit(jax.vmap(jax.value_and_grad(make_cost(stiffer)), in_axes=(None, 0)))  # the cell as constants
+    v, _ = baked({k: jnp.asarray(x) for k, x in initial_theta(cfg).items()}, jax.random.split(jax.random.key(7), 2))
+    np.testing.assert_allclose(got["cost_mean"], float(np.mean(v)), rtol=1e-3)
+
+
 def test_feedforward_scale_gets_a_gradient():
     from softforce import model, signal
 

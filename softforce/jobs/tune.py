@@ -197,13 +197,13 @@ def _plot_tracking(path: Path, cfg: TuneConfig, res: TuneResult, ff) -> None:
     ref = tr.study_force_reference(*parse_reference(cfg.reference), n_samples=cfg.n_steps)
 
     @jax.jit
-    def trace(gains, key):
+    def trace(gains, key, base):  # the cell an argument: one program for every cell
         return rollout(plant, base, *controller_of(cfg, gains, ff), key, force_ref=ref).trace
 
     rows = []
     for label, gains in (("initial", gains_of(initial_theta(cfg, ff is not None), cfg, ff)), ("tuned", res.gains)):
         gains = {k: jnp.asarray(v, float) for k, v in gains.items()}
-        out = trace(gains, jax.random.key(20_000 + cfg.seed))
+        out = trace(gains, jax.random.key(20_000 + cfg.seed), base)
         text = f"kp {float(gains['kp_mps_per_n']):.3g} m/s/N" + (f", ki {float(gains['ki_mps_per_ns']):.3g} m/s/(N s)"
                                                                 if cfg.controller == "PI" else "")
         rows.append((f"{label} gains: {text}", out.force_ref_n, out.force_n))

@@ -26,11 +26,13 @@ import numpy as np
 from .. import trajectories as tr
 from ..config import to_dict
 from ..errors import UsageError
+from ..jit import BoundJit
 from ..rollout import SafetyLimits, rollout
 from .study import FAILED_COST, KI_RANGE, KP_RANGE, parse_reference
 from .tune_grad import (
     ROLLOUTS_PER_GRADIENT,
     controller_of,
+    programs_key,
     measure_gradient_cost,
     plant_params,
     tune,
@@ -39,30 +41,35 @@ from .tune_grad import (
 __all__ = ["evaluate", "grid_search", "benchmark"]
 
 def _eval_fn(cfg, plant=None, ff=None, safety: SafetyLimits = SafetyLimits()):
-    """jit fn(kp (C,), ki (C,), ff_scale (C,), keys (S,)) -> (mse, status), (C, S); exact sponge."""
-    if ff is None and safety == SafetyLimits():
-        return _cached_eval_fn(cfg, plant)
-    return _make_eval_fn(cfg, plant, ff, safety)
+    """jit fn(kp (C,), ki (C,), ff_scale (C,), keys (S,)) -> (mse, status), (C, S); exact sponge.
 
-
-@functools.lru_cache(maxsize=16)
-def _cached_eval_fn(cfg, plant=None):
-    return _make_eval_fn(cfg, plant, None, SafetyLimits())
-
-
-def _make_eval_fn(cfg, plant, ff, safety: SafetyLimits):
+    A `softforce.jit.BoundJit`: the cell's plant parameters are an argument of the program, which is
+    cached without feedforward and shared by every cell and sensor setting.
+    """
     from ..plants import AxisPlant
 
     plant = AxisPlant() if plant is None else plant
-    base = plant_params(cfg, plant, smooth=False)
+    if ff is None and safety == SafetyLimits():
+        program = _cached_eval_program(programs_key(cfg), plant)
+    else:
+        program = _eval_program(cfg, plant, ff, safety)
+    return BoundJit(program, plant_params(cfg, plant, smooth=False))
+
+
+def _eval_program(cfg, plant, ff, safety: SafetyLimits):
     ref = tr.study_force_reference(*parse_reference(cfg.reference), n_samples=cfg.n_steps)
 
-    def one(kp, ki, ffs, key):
+    def one(kp, ki, ffs, key, base):
         ctrl, cparams = controller_of(cfg, {"kp_mps_per_n": kp, "ki_mps_per_ns": ki, "ff_scale": ffs}, ff)
         out = rollout(plant, base, ctrl, cparams, key, force_ref=ref, safety=safety)
         return jnp.mean(jnp.square(out.trace.force_ref_n - out.trace.force_n)), out.status
 
-    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0)), in_axes=(0, 0, 0, None)))
+    return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0, None)), in_axes=(0, 0, 0, None, None)))
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_eval_program(cfg, plant):
+    return _eval_program(cfg, plant, None, SafetyLimits())
 
 
 def _costs(mse, status):

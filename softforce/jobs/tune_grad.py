@@ -31,6 +31,7 @@ from .. import trajectories as tr
 from ..cells import load_cell
 from ..contact import default_sponge, scaled_sponge
 from ..errors import SoftforceError
+from ..jit import BoundJit
 from ..rollout import SafetyLimits, rollout
 from ..sensors import SensorParams
 from .study import make_controller, parse_reference
@@ -42,6 +43,7 @@ __all__ = [
     "gains_of",
     "controller_of",
     "plant_params",
+    "programs_key",
     "make_cost",
     "value_and_grad_fn",
     "tune",
@@ -181,14 +183,23 @@ def make_cost(cfg, *, plant=None, ff=None, smooth: bool = True, safety: SafetyLi
       >>> callable(cost)  # cost(initial_theta(cfg), jax.random.key(0)) -> MSE (N^2)
       True
     """
+    plant = _axis(plant)
+    cost, base = _cost_of_params(cfg, plant, ff, safety), plant_params(cfg, plant, smooth)
+    return lambda theta, key: cost(theta, key, base)
+
+
+def _axis(plant):
     from ..plants import AxisPlant
 
-    plant = AxisPlant() if plant is None else plant
-    base = plant_params(cfg, plant, smooth)
+    return AxisPlant() if plant is None else plant
+
+
+def _cost_of_params(cfg, plant, ff, safety: SafetyLimits = SafetyLimits()):
+    """`make_cost`'s cost with the cell's plant parameters as an argument: ``cost(theta, key, base)``."""
     ref = tr.study_force_reference(*parse_reference(cfg.reference), n_samples=cfg.n_steps)
     lo, hi = (float(np.log(v)) for v in cfg.stiffness_range)
 
-    def cost(theta, key):
+    def cost(theta, key, base):
         k_noise, k_sponge = jax.random.split(key)
         scale = jnp.exp(jax.random.uniform(k_sponge, (), minval=lo, maxval=hi) if hi > lo else lo)
         params = base.replace(contact=scaled_sponge(base.contact, scale, 1.0))
@@ -199,28 +210,66 @@ def make_cost(cfg, *, plant=None, ff=None, smooth: bool = True, safety: SafetyLi
     return cost
 
 
-def _batch_value_and_grad(cost):
-    def batch_cost(theta, keys):
-        return jnp.mean(jax.vmap(cost, in_axes=(None, 0))(theta, keys))
+def programs_key(cfg):
+    """A `TuneConfig` as the key of the cached programs: `cfg` with the fields that choose only the plant parameters (the cell, the sensors) set to one value.
+
+    The key of the cached programs below: they take the plant parameters as an argument
+    (`softforce.jit.BoundJit`), so every cell and sensor setting shares them.
+
+    Examples:
+      >>> from softforce.jobs.tune import TuneConfig
+      >>> programs_key(TuneConfig(cell="ideal", sensors="ideal")) == programs_key(TuneConfig())
+      True
+    """
+    from ..cells import DEFAULT_CELL
+
+    return dataclasses.replace(cfg, cell=DEFAULT_CELL, sensors="noisy")
+
+
+def _vg_program(cfg, plant, ff=None):
+    cost = _cost_of_params(cfg, plant, ff)
+
+    def batch_cost(theta, keys, base):
+        return jnp.mean(jax.vmap(cost, in_axes=(None, 0, None))(theta, keys, base))
 
     return jax.jit(jax.value_and_grad(batch_cost))
 
 
-@functools.lru_cache(maxsize=16)
+def _batch_value_and_grad(cfg, plant, ff=None):
+    program = _VG(programs_key(cfg), plant) if ff is None else _vg_program(cfg, plant, ff)
+    return BoundJit(program, plant_params(cfg, plant, smooth=True))
+
+
 def value_and_grad_fn(cfg, plant=None):
-    """The jitted ``(theta, keys (B,)) -> (mean cost, gradient)`` of a batch on the smooth sponge (cached)."""
-    return _batch_value_and_grad(make_cost(cfg, plant=plant, smooth=True))
+    """The jitted ``(theta, keys (B,)) -> (mean cost, gradient)`` of a batch on the smooth sponge (a `BoundJit`; its
+    program is cached and shared by every cell)."""
+    return _batch_value_and_grad(cfg, _axis(plant))
 
 
-@functools.lru_cache(maxsize=16)
+def _forward_program(cfg, plant):
+    cost = _cost_of_params(cfg, plant, None)
+    return jax.jit(lambda th, ks, base: jnp.mean(jax.vmap(cost, in_axes=(None, 0, None))(th, ks, base)))
+
+
 def _forward_fn(cfg, plant=None):
-    cost = make_cost(cfg, plant=plant, smooth=True)
-    return jax.jit(lambda th, ks: jnp.mean(jax.vmap(cost, in_axes=(None, 0))(th, ks)))
+    plant = _axis(plant)
+    return BoundJit(_FORWARD(programs_key(cfg), plant), plant_params(cfg, plant, smooth=True))
 
 
-@functools.lru_cache(maxsize=16)
-def _per_seed_grad_fn(cfg, plant=None):
-    return jax.jit(jax.vmap(jax.value_and_grad(make_cost(cfg, plant=plant, smooth=True)), in_axes=(None, 0)))
+def _per_seed_program(cfg, plant, ff=None):
+    return jax.jit(jax.vmap(jax.value_and_grad(_cost_of_params(cfg, plant, ff)), in_axes=(None, 0, None)))
+
+
+def _per_seed_grad_fn(cfg, plant=None, ff=None):
+    plant = _axis(plant)
+    program = _PER_SEED(programs_key(cfg), plant) if ff is None else _per_seed_program(cfg, plant, ff)
+    return BoundJit(program, plant_params(cfg, plant, smooth=True))
+
+
+# The programs without feedforward, cached by `programs_key` and plant (a feedforward's weights are constants in its programs).
+_VG = functools.lru_cache(maxsize=16)(_vg_program)
+_FORWARD = functools.lru_cache(maxsize=16)(_forward_program)
+_PER_SEED = functools.lru_cache(maxsize=16)(_per_seed_program)
 
 
 def _optimizer(cfg):
@@ -250,7 +299,7 @@ def tune(cfg, *, plant=None, ff=None, progress: bool = False) -> TuneResult:
 
     from .progress import bar
 
-    vg = value_and_grad_fn(cfg, plant) if ff is None else _batch_value_and_grad(make_cost(cfg, plant=plant, ff=ff))
+    vg = value_and_grad_fn(cfg, plant) if ff is None else _batch_value_and_grad(cfg, _axis(plant), ff)
     opt = _optimizer(cfg)
     theta = initial_theta(cfg, with_ff=ff is not None)
     state = opt.init(theta)
@@ -308,10 +357,7 @@ def gradient_statistics(cfg, theta: dict, n_seeds: int = 16, *, seed: int = 7, p
       per parameter name: ``{"mean", "std", "snr"}`` (snr = |mean| / std; d cost / d log gain,
       N^2 per unit log), plus ``"cost_mean"``, ``"cost_std"`` (N^2) and ``"n_seeds"``.
     """
-    if ff is None:
-        fn = _per_seed_grad_fn(cfg, plant)
-    else:
-        fn = jax.jit(jax.vmap(jax.value_and_grad(make_cost(cfg, plant=plant, ff=ff)), in_axes=(None, 0)))
+    fn = _per_seed_grad_fn(cfg, plant, ff)
     theta = {k: jnp.asarray(v, dtype=float) for k, v in theta.items()}
     keys = jax.random.split(jax.random.key(seed), n_seeds)
     v, g = fn(theta, keys)
