@@ -29,7 +29,7 @@ import numpy as np
 from .. import metrics as metrics_lib
 from .. import trajectories as tr
 from ..control import ActorCriticController, FeedforwardParams, FeedforwardPIController, PIController, PIParams
-from ..jit import fast_jit
+from ..jit import BoundJit, fast_jit
 from ..rollout import batch_axes, rollout_batch, rollout_trials_batch
 from .study import AC_RANGES, AC_STUDY, FAILED_COST, FF_CONTROLLERS, ac_params
 
@@ -79,10 +79,10 @@ def fixed_cases_fn(plant, cell, keep_trace: bool, shared: bool = False):
       shared: the feedforward weight and the reference are one for all cases (a search).
 
     Returns:
-      ``cases(kp, ki, ffw, refs, ff, keys) -> (scores (C, S, ...), trace or None)``: a jitted program with
-      the cell's plant parameters bound as its first argument.
+      ``cases(kp, ki, ffw, refs, ff, keys) -> (scores (C, S, ...), trace or None)``: a `softforce.jit.BoundJit`:
+      a jitted program with the cell's plant parameters bound as its last argument.
     """
-    return functools.partial(_fixed_program(plant, keep_trace, shared), _cell_params(plant, cell))
+    return BoundJit(_fixed_program(plant, keep_trace, shared), _cell_params(plant, cell))
 
 
 @functools.lru_cache(maxsize=None)
@@ -90,7 +90,7 @@ def _fixed_program(plant, keep_trace: bool, shared: bool):
     ctrl = FeedforwardPIController()
     _onsets()
 
-    def cases(pp, kp, ki, ffw, refs, ff, keys):
+    def cases(kp, ki, ffw, refs, ff, keys, pp):
         n_cases, n_seeds = kp.shape[0], keys.shape[0]
         batched = ("kp_mps_per_n", "ki_mps_per_ns") + (() if shared else ("ff_scale",))
         params = FeedforwardParams(kp_mps_per_n=kp, ki_mps_per_ns=ki, neural=ff["neural"], filter=ff["filter"], ff_scale=ffw)
@@ -126,14 +126,14 @@ def ac_cases_fn(plant, cell, n_train: int, keep_trace: bool, shared: bool = Fals
       learning curve.
     """
     program = _ac_program(plant, float(cell.rest_between_trials_s), n_train, keep_trace, shared, controller)
-    return functools.partial(program, _cell_params(plant, cell))
+    return BoundJit(program, _cell_params(plant, cell))
 
 
 @functools.lru_cache(maxsize=None)
 def _ac_program(plant, rest_s: float, n_train: int, keep_trace: bool, shared: bool, controller: ActorCriticController):
     _onsets()
 
-    def cases(pp, c, train_refs, eval_refs, keys):
+    def cases(c, train_refs, eval_refs, keys, pp):
         n_cases, n_seeds = next(iter(c.values())).shape[0], keys.shape[0]
         per = _per_env(c, n_seeds)
         extra = {k: per[k] for k in ("actor_w", "lr_boost", "decay_samples") if k in per}
@@ -166,14 +166,14 @@ def protocol_check_fn(plant, cell, n_trials: int):
       ``check(kp, ki, ref, keys) -> (trial_mse (S, n_trials), trial_failed (S, n_trials))`` (jitted, the
       cell's plant parameters bound).
     """
-    return functools.partial(_protocol_program(plant, float(cell.rest_between_trials_s), n_trials), _cell_params(plant, cell))
+    return BoundJit(_protocol_program(plant, float(cell.rest_between_trials_s), n_trials), _cell_params(plant, cell))
 
 
 @functools.lru_cache(maxsize=None)
 def _protocol_program(plant, rest_s: float, n_trials: int):
     ctrl = PIController()
 
-    def check(pp, kp, ki, ref, keys):
+    def check(kp, ki, ref, keys, pp):
         params = PIParams(kp, ki)
         refs = jax.tree_util.tree_map(lambda a: jnp.stack([a] * n_trials), ref)
         multi = rollout_trials_batch(plant, pp, ctrl, params, keys, force_refs=refs, rest_s=rest_s)
