@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 from typing import Literal
 from pathlib import Path
 
@@ -57,7 +58,8 @@ from ..rollout import rollout
 from .runner import check_run_folder, file_digest
 from .study import KI_RANGE, KP_RANGE, load_feedforward, model_folder, parse_reference
 from .tune_eval import benchmark, evaluate
-from .tune_grad import TuneResult, controller_of, gains_of, gradient_statistics, initial_theta, plant_params, tune
+from .tune_grad import (TuneResult, controller_of, gains_of, gradient_statistics, initial_theta, plant_params, programs_key,
+                        tune)
 
 __all__ = [
     "TuneConfig",
@@ -187,6 +189,13 @@ def _plot_history(path: Path, res: TuneResult) -> None:
     plt.close(fig)
 
 
+@functools.lru_cache(maxsize=16)
+def _trace_program(cfg: TuneConfig, plant, ff=None):
+    """The jitted trace of one rollout, ``(gains, key, base) -> Trace``: the cell an argument, one program for every cell."""
+    ref = tr.study_force_reference(*parse_reference(cfg.reference), n_samples=cfg.n_steps)
+    return jax.jit(lambda gains, key, base: rollout(plant, base, *controller_of(cfg, gains, ff), key, force_ref=ref).trace)
+
+
 def _plot_tracking(path: Path, cfg: TuneConfig, res: TuneResult, ff) -> None:
     """Force and error of one held-out rollout (exact sponge, axis plant) with the initial and the tuned gains."""
     from .. import plots
@@ -194,12 +203,7 @@ def _plot_tracking(path: Path, cfg: TuneConfig, res: TuneResult, ff) -> None:
 
     plant = AxisPlant()
     base = plant_params(cfg, plant, smooth=False)
-    ref = tr.study_force_reference(*parse_reference(cfg.reference), n_samples=cfg.n_steps)
-
-    @jax.jit
-    def trace(gains, key, base):  # the cell an argument: one program for every cell
-        return rollout(plant, base, *controller_of(cfg, gains, ff), key, force_ref=ref).trace
-
+    trace = _trace_program(programs_key(cfg), plant) if ff is None else _trace_program.__wrapped__(cfg, plant, ff)
     rows = []
     for label, gains in (("initial", gains_of(initial_theta(cfg, ff is not None), cfg, ff)), ("tuned", res.gains)):
         gains = {k: jnp.asarray(v, float) for k, v in gains.items()}

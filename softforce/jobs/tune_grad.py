@@ -9,6 +9,10 @@ averaging the gradient over a batch of seeds (and sponges, for robust tuning);
 `softforce.jobs.tune`; exact evaluation and the grid-search comparison are in
 `softforce.jobs.tune_eval`.
 
+`tune` and `gradient_statistics` run one compiled program, the per-seed values and gradients of a
+batch of ``cfg.batch`` seeds (`per_seed_value_and_grad_fn`): the step averages them, the
+statistics call it on their seeds a batch at a time, so a tune run compiles it once.
+
 Examples:
   >>> from softforce.jobs.tune import TuneConfig
   >>> cfg = TuneConfig(n_steps=100, iterations=2, batch=1, sensors="ideal")
@@ -46,6 +50,7 @@ __all__ = [
     "programs_key",
     "make_cost",
     "value_and_grad_fn",
+    "per_seed_value_and_grad_fn",
     "tune",
     "gradient_statistics",
     "measure_gradient_cost",
@@ -260,10 +265,32 @@ def _per_seed_program(cfg, plant, ff=None):
     return jax.jit(jax.vmap(jax.value_and_grad(_cost_of_params(cfg, plant, ff)), in_axes=(None, 0, None)))
 
 
-def _per_seed_grad_fn(cfg, plant=None, ff=None):
+def per_seed_value_and_grad_fn(cfg, plant=None, ff=None):
+    """The jitted ``(theta, keys (B,)) -> (costs (B,), gradients {name: (B,)})``: one rollout's cost (N^2) and its
+    gradient per seed, on the smooth sponge (a `BoundJit`; without `ff` its program is cached and shared by every
+    cell). `tune` averages it over a batch; `gradient_statistics` calls it on its seeds a batch at a time.
+
+    Examples:
+      >>> from softforce.jobs.tune import TuneConfig
+      >>> cfg = TuneConfig(n_steps=100, batch=1, sensors="ideal")
+      >>> costs, grads = per_seed_value_and_grad_fn(cfg)(initial_theta(cfg), jax.random.split(jax.random.key(0), 1))
+      >>> costs.shape, sorted(grads)
+      ((1,), ['log_ki', 'log_kp'])
+    """
     plant = _axis(plant)
     program = _PER_SEED(programs_key(cfg), plant) if ff is None else _per_seed_program(cfg, plant, ff)
     return BoundJit(program, plant_params(cfg, plant, smooth=True))
+
+
+def _mean_value_and_grad(per_seed):
+    """``(theta, keys) -> (mean cost, mean gradient)`` of a `per_seed_value_and_grad_fn`; its ``lower`` is the per-seed program's."""
+    @functools.wraps(per_seed)
+    def vg(theta, keys):
+        costs, grads = per_seed(theta, keys)
+        return jnp.mean(costs), jax.tree_util.tree_map(lambda g: jnp.mean(g, axis=0), grads)
+
+    vg.lower = per_seed.lower
+    return vg
 
 
 # The programs without feedforward, cached by `programs_key` and plant (a feedforward's weights are constants in its programs).
@@ -299,7 +326,7 @@ def tune(cfg, *, plant=None, ff=None, progress: bool = False) -> TuneResult:
 
     from .progress import bar
 
-    vg = value_and_grad_fn(cfg, plant) if ff is None else _batch_value_and_grad(cfg, _axis(plant), ff)
+    vg = _mean_value_and_grad(per_seed_value_and_grad_fn(cfg, plant, ff))
     opt = _optimizer(cfg)
     theta = initial_theta(cfg, with_ff=ff is not None)
     state = opt.init(theta)
@@ -357,13 +384,16 @@ def gradient_statistics(cfg, theta: dict, n_seeds: int = 16, *, seed: int = 7, p
       per parameter name: ``{"mean", "std", "snr"}`` (snr = |mean| / std; d cost / d log gain,
       N^2 per unit log), plus ``"cost_mean"``, ``"cost_std"`` (N^2) and ``"n_seeds"``.
     """
-    fn = _per_seed_grad_fn(cfg, plant, ff)
+    fn = per_seed_value_and_grad_fn(cfg, plant, ff)
     theta = {k: jnp.asarray(v, dtype=float) for k, v in theta.items()}
     keys = jax.random.split(jax.random.key(seed), n_seeds)
-    v, g = fn(theta, keys)
+    pad = -n_seeds % cfg.batch  # the program's batch: the last call repeats the last key
+    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
+    parts = [fn(theta, keys[i:i + cfg.batch]) for i in range(0, n_seeds + pad, cfg.batch)]
+    v = np.concatenate([np.asarray(p[0], float) for p in parts])[:n_seeds]
+    g = {k: np.concatenate([np.asarray(p[1][k], float) for p in parts])[:n_seeds] for k in parts[0][1]}
     out = {}
     for k, gk in g.items():
-        gk = np.asarray(gk, float)
         m, s = float(gk.mean()), float(gk.std(ddof=1)) if n_seeds > 1 else 0.0
         out[k] = {"mean": m, "std": s, "snr": abs(m) / s if s > 0 else float("inf")}
     v = np.asarray(v, float)

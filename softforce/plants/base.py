@@ -216,10 +216,32 @@ class Plant(abc.ABC):
 
     A subclass implements the physics hooks `_init_physics`, `_tool_depth` and `_physics_substep`;
     the contact layer, sensors, latency, faults, health and trials are shared here.
+
+    Two plants of one class made with the same settings (`_settings`) are equal and hash alike, so a
+    program cached or jitted for one (the jobs' program caches, a ``static_argnums`` plant) serves
+    the other; a subclass that keeps other state overrides `_settings` (None: equal only to itself).
     """
 
     dt_s: float = CONTROL_DT_S
     n_substeps: int = 4
+
+    def _settings(self) -> tuple | None:
+        """What makes two plants of this class the same plant; None: only the plant itself.
+
+        A class with no ``__init__`` of its own keeps no settings: all its plants are equal. One with an
+        ``__init__`` and no `_settings` of its own may keep state of its own, so its plants are equal only to themselves.
+        """
+        return () if type(self).__init__ is object.__init__ else None
+
+    def __eq__(self, other) -> bool:
+        mine = self._settings()
+        if mine is None or type(other) is not type(self):
+            return self is other
+        return other._settings() == mine
+
+    def __hash__(self) -> int:
+        mine = self._settings()
+        return object.__hash__(self) if mine is None else hash((type(self), mine))
 
     @property
     def physics_dt_s(self) -> float:

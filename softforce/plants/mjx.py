@@ -46,9 +46,11 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import sys
 import warnings
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -215,6 +217,7 @@ class MJXPlant(Plant):
             raise UsageError(f"cannot load MJCF {str(path)!r}: {err}") from err
         self._check_model(m, path)
         self.xml_path = str(path)
+        self._xml_sha256 = hashlib.sha256(Path(path).read_bytes()).hexdigest()
         self.impl = impl
         self.dls_damping = float(dls_damping)
         self.hold_gain_pos_per_s = float(hold_gain_pos_per_s)
@@ -229,6 +232,10 @@ class MJXPlant(Plant):
         mujoco.mj_forward(m, d)
         self.home_tip_z_m = float(d.site_xpos[self.tip_site_id, 2])
         self._home = mjx.put_data(m, d, impl=impl)
+
+    def _settings(self) -> tuple:
+        """Equal plants: the same MJCF file (its bytes) and the same settings (`softforce.plants.base.Plant`)."""
+        return (self._xml_sha256, self.impl, self.dls_damping, self.hold_gain_pos_per_s, self.hold_gain_rot_per_s)
 
     @staticmethod
     def _check_model(m, path):
