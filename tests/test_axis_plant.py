@@ -65,3 +65,22 @@ def test_vmap_over_sponges_matches_single():
 def test_bad_params_raise(params, match):
     with pytest.raises(UsageError, match=match):
         PLANT.validate(params)
+
+
+def test_plants_with_the_same_settings_are_equal_and_share_compiled_programs():
+    """Plants compare and hash by their settings, so a program cached or jitted for one plant serves an equal one."""
+    from softforce._cache import compile_stats
+
+    class Tuned(AxisPlant):  # an __init__ of its own may keep state: equal only to itself
+        def __init__(self, gain):
+            self.gain = gain
+
+    assert AxisPlant() == PLANT and hash(AxisPlant()) == hash(PLANT) and {PLANT: 1}[AxisPlant()] == 1
+    assert Tuned(1.0) != Tuned(1.0) and Tuned(1.0) != PLANT
+    step = jax.jit(lambda plant, params, s: plant.step(params, s, 0.0)[1].force_n, static_argnums=0)
+    s0 = PLANT.reset(IDEAL, jax.random.key(0))
+    first = step(PLANT, IDEAL, s0)
+    before = compile_stats()
+    again = step(AxisPlant(), IDEAL, s0)
+    assert (compile_stats() - before).programs == 0
+    assert float(again) == float(first)

@@ -176,6 +176,15 @@ def test_constructor_errors():
     assert make_plant("mjx").name == "mjx"
 
 
+def test_mjx_plants_are_equal_by_their_model_file_and_settings(x64, tmp_path):
+    plant = x64["plant"]
+    assert MJXPlant() == plant and hash(MJXPlant()) == hash(plant)
+    assert MJXPlant(dls_damping=2e-3) != plant and plant != AxisPlant()
+    xml = tmp_path / "ur10.xml"  # another file, the same bytes: the same plant
+    xml.write_bytes(open(plant.xml_path, "rb").read())
+    assert MJXPlant(xml_path=xml) == plant
+
+
 @pytest.mark.slow
 def test_grad_wrt_contact_stiffness_matches_finite_differences():
     with jax.enable_x64(True):
