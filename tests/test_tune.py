@@ -49,6 +49,23 @@ def test_adam_lowers_the_cost():
     assert res.rollouts == 20 * 1 * 3 and res.skipped_steps == 0
 
 
+def test_another_start_seed_and_optimiser_compile_nothing_new():
+    """The programs take the log-gains, the keys and the plant parameters as arguments: a second tune that
+    changes only those and the optimiser's settings runs on the first one's compiled gradient, and its
+    gradient statistics (any number of seeds) on the same program."""
+    from softforce._cache import compile_stats
+
+    first = tune(TuneConfig(sensors="ideal", n_steps=100, iterations=2, batch=1))  # tune_grad's doctest's program
+    before = compile_stats()
+    cfg = TuneConfig(sensors="noisy", n_steps=100, iterations=3, batch=1, learning_rate=0.1, b1=0.5, seed=4,
+                     init_kp=2e-3, init_ki=3e-2)
+    again = tune(cfg)
+    stats = gradient_statistics(cfg, again.theta, n_seeds=3)
+    spent = compile_stats() - before
+    assert spent.seconds < 0.5, spent  # a handful of one-operation programs at most, no rollout
+    assert again.gains != first.gains and len(again.history["cost"]) == 3 and stats["n_seeds"] == 3
+
+
 def test_gradient_statistics_over_seeds():
     cfg = TuneConfig(sensors="noisy", n_steps=100, stiffness_range=(0.8, 1.25))  # the CLI test's program
     s = gradient_statistics(cfg, initial_theta(cfg), n_seeds=2)

@@ -216,19 +216,27 @@ def _cost_of_params(cfg, plant, ff, safety: SafetyLimits = SafetyLimits()):
 
 
 def programs_key(cfg):
-    """A `TuneConfig` as the key of the cached programs: `cfg` with the fields that choose only the plant parameters (the cell, the sensors) set to one value.
+    """A `TuneConfig` as the key of the cached programs: `cfg` with the fields that no program depends on set to their defaults.
 
-    The key of the cached programs below: they take the plant parameters as an argument
-    (`softforce.jit.BoundJit`), so every cell and sensor setting shares them.
+    The programs take the plant parameters (`softforce.jit.BoundJit`), the log-gains and the keys as
+    arguments, so every cell, sensor setting, start, seed, batch and optimiser setting shares them
+    (`_NOT_IN_PROGRAMS`); the controller, reference, rollout length and stiffness range are in the key.
 
     Examples:
       >>> from softforce.jobs.tune import TuneConfig
-      >>> programs_key(TuneConfig(cell="ideal", sensors="ideal")) == programs_key(TuneConfig())
+      >>> programs_key(TuneConfig(cell="ideal", sensors="ideal", learning_rate=0.1, seed=3)) == programs_key(TuneConfig())
       True
+      >>> programs_key(TuneConfig(n_steps=100)) == programs_key(TuneConfig())
+      False
     """
-    from ..cells import DEFAULT_CELL
+    defaults = type(cfg)()
+    return dataclasses.replace(cfg, **{f: getattr(defaults, f) for f in _NOT_IN_PROGRAMS})
 
-    return dataclasses.replace(cfg, cell=DEFAULT_CELL, sensors="noisy")
+
+_NOT_IN_PROGRAMS = ("cell", "sensors",  # the plant parameters: an argument
+                    "iterations", "batch", "learning_rate", "final_lr_fraction", "b1", "b2", "clip_norm",  # the optimiser's
+                    "init_kp", "init_ki", "seed")  # the start and the keys: arguments
+"""`TuneConfig` fields that no compiled program of tune depends on; every other field is part of the programs' key."""
 
 
 def _vg_program(cfg, plant, ff=None):
