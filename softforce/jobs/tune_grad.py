@@ -239,24 +239,11 @@ _NOT_IN_PROGRAMS = ("cell", "sensors",  # the plant parameters: an argument
 """`TuneConfig` fields that no compiled program of tune depends on; every other field is part of the programs' key."""
 
 
-def _vg_program(cfg, plant, ff=None):
-    cost = _cost_of_params(cfg, plant, ff)
-
-    def batch_cost(theta, keys, base):
-        return jnp.mean(jax.vmap(cost, in_axes=(None, 0, None))(theta, keys, base))
-
-    return jax.jit(jax.value_and_grad(batch_cost))
-
-
-def _batch_value_and_grad(cfg, plant, ff=None):
-    program = _VG(programs_key(cfg), plant) if ff is None else _vg_program(cfg, plant, ff)
-    return BoundJit(program, plant_params(cfg, plant, smooth=True))
-
-
 def value_and_grad_fn(cfg, plant=None):
-    """The jitted ``(theta, keys (B,)) -> (mean cost, gradient)`` of a batch on the smooth sponge (a `BoundJit`; its
-    program is cached and shared by every cell)."""
-    return _batch_value_and_grad(cfg, _axis(plant))
+    """``(theta, keys (B,)) -> (mean cost, mean gradient)`` of a batch on the smooth sponge: the mean over seeds of
+    `per_seed_value_and_grad_fn`, whose compiled program it runs (cached and shared by every cell); its ``lower``
+    is that program's."""
+    return _mean_value_and_grad(per_seed_value_and_grad_fn(cfg, plant))
 
 
 def _forward_program(cfg, plant):
@@ -302,7 +289,6 @@ def _mean_value_and_grad(per_seed):
 
 
 # The programs without feedforward, cached by `programs_key` and plant (a feedforward's weights are constants in its programs).
-_VG = functools.lru_cache(maxsize=16)(_vg_program)
 _FORWARD = functools.lru_cache(maxsize=16)(_forward_program)
 _PER_SEED = functools.lru_cache(maxsize=16)(_per_seed_program)
 
@@ -409,7 +395,7 @@ def gradient_statistics(cfg, theta: dict, n_seeds: int = 16, *, seed: int = 7, p
 
 
 def measure_gradient_cost(cfg, *, repeats: int = 5, plant=None) -> dict:
-    """Wall time of a batch's gradient against its forward rollouts (same batch, compiled).
+    """Wall time of a batch's gradients (the per-seed program `tune` runs) against its forward rollouts (same batch, compiled).
 
     Returns:
       ``{"forward_s", "gradient_s", "ratio"}``: seconds per call (best of `repeats`) and
@@ -417,7 +403,7 @@ def measure_gradient_cost(cfg, *, repeats: int = 5, plant=None) -> dict:
     """
     theta = initial_theta(cfg)
     keys = jax.random.split(jax.random.key(0), cfg.batch)
-    fwd, vg = _forward_fn(cfg, plant), value_and_grad_fn(cfg, plant)
+    fwd, vg = _forward_fn(cfg, plant), per_seed_value_and_grad_fn(cfg, plant)
 
     def best(f):
         jax.block_until_ready(f(theta, keys))
