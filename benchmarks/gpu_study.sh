@@ -6,6 +6,9 @@
 # Usage on the device: bash benchmarks/gpu_study.sh OUT_DIR CELL [cache]
 # With "cache": only the cold and warm reproduce runs, then benchmarks/bench_reproduce.py (compilation per stage);
 # with "warm": only the cold and warm reproduce runs.
+# The lent devices have no network: `pip install .` fails there (its build needs setuptools>=77), so run from
+# the checkout (PYTHONPATH=$PWD), and install the carried wheels of mujoco, mujoco-mjx and trimesh (which
+# mujoco.mjx imports) first: pip install --no-deps .whl/{mujoco,mujoco_mjx,trimesh}-*.whl
 set -uo pipefail
 OUT=${1:?output folder}; CELL=${2:-study}; MODE=${3:-all}
 export PYTHONUNBUFFERED=1 SOFTFORCE_CACHE_DIR=${SOFTFORCE_CACHE_DIR:-/tmp/sfcache}
