@@ -110,6 +110,7 @@ nav:
       - Render a rollout to GIF or MP4: render.md
   - The study in simulation:
       - Reproduction: reproduction.md
+      - "Tables: paper scale, H200, study cell (latest code)": results/reproduce_paper_h200_cached_tables.md
       - "Tables: paper scale, H100, study cell": results/reproduce_paper_h100_study_tables.md
       - "Tables: CPU run, study cell": results/reproduce_cpu_study_tables.md
       - "Tables: CPU run, ideal cell": results/reproduce_cpu_ideal_tables.md
