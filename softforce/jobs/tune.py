@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 from typing import Literal
 from pathlib import Path
 
@@ -58,8 +57,8 @@ from ..rollout import rollout
 from .runner import check_run_folder, file_digest
 from .study import KI_RANGE, KP_RANGE, load_feedforward, model_folder, parse_reference
 from .tune_eval import benchmark, evaluate
-from .tune_grad import (TuneResult, controller_of, gains_of, gradient_statistics, initial_theta, plant_params, programs_key,
-                        tune)
+from .tune_grad import (TuneResult, cached_program, controller_of, gains_of, gradient_statistics, initial_theta,
+                        plant_params, tune)
 
 __all__ = [
     "TuneConfig",
@@ -189,7 +188,7 @@ def _plot_history(path: Path, res: TuneResult) -> None:
     plt.close(fig)
 
 
-@functools.lru_cache(maxsize=16)
+@cached_program
 def _trace_program(cfg: TuneConfig, plant, ff=None):
     """The jitted trace of one rollout, ``(gains, key, base) -> Trace``: the cell an argument, one program for every cell."""
     ref = tr.study_force_reference(*parse_reference(cfg.reference), n_samples=cfg.n_steps)
@@ -203,7 +202,7 @@ def _plot_tracking(path: Path, cfg: TuneConfig, res: TuneResult, ff) -> None:
 
     plant = AxisPlant()
     base = plant_params(cfg, plant, smooth=False)
-    trace = _trace_program(programs_key(cfg), plant) if ff is None else _trace_program.__wrapped__(cfg, plant, ff)
+    trace = _trace_program(cfg, plant, ff)
     rows = []
     for label, gains in (("initial", gains_of(initial_theta(cfg, ff is not None), cfg, ff)), ("tuned", res.gains)):
         gains = {k: jnp.asarray(v, float) for k, v in gains.items()}

@@ -16,7 +16,6 @@ Examples:
 
 from __future__ import annotations
 
-import functools
 import time
 
 import jax
@@ -32,7 +31,7 @@ from .study import FAILED_COST, KI_RANGE, KP_RANGE, parse_reference
 from .tune_grad import (
     ROLLOUTS_PER_GRADIENT,
     controller_of,
-    programs_key,
+    cached_program,
     measure_gradient_cost,
     plant_params,
     tune,
@@ -49,13 +48,10 @@ def _eval_fn(cfg, plant=None, ff=None, safety: SafetyLimits = SafetyLimits()):
     from ..plants import AxisPlant
 
     plant = AxisPlant() if plant is None else plant
-    if ff is None and safety == SafetyLimits():
-        program = _cached_eval_program(programs_key(cfg), plant)
-    else:
-        program = _eval_program(cfg, plant, ff, safety)
-    return BoundJit(program, plant_params(cfg, plant, smooth=False))
+    return BoundJit(_eval_program(cfg, plant, ff, safety), plant_params(cfg, plant, smooth=False))
 
 
+@cached_program
 def _eval_program(cfg, plant, ff, safety: SafetyLimits):
     ref = tr.study_force_reference(*parse_reference(cfg.reference), n_samples=cfg.n_steps)
 
@@ -65,11 +61,6 @@ def _eval_program(cfg, plant, ff, safety: SafetyLimits):
         return jnp.mean(jnp.square(out.trace.force_ref_n - out.trace.force_n)), out.status
 
     return jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, None, 0, None)), in_axes=(0, 0, 0, None, None)))
-
-
-@functools.lru_cache(maxsize=16)
-def _cached_eval_program(cfg, plant):
-    return _eval_program(cfg, plant, None, SafetyLimits())
 
 
 def _costs(mse, status):

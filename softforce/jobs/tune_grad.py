@@ -48,6 +48,7 @@ __all__ = [
     "controller_of",
     "plant_params",
     "programs_key",
+    "cached_program",
     "make_cost",
     "value_and_grad_fn",
     "per_seed_value_and_grad_fn",
@@ -239,6 +240,22 @@ _NOT_IN_PROGRAMS = ("cell", "sensors",  # the plant parameters: an argument
 """`TuneConfig` fields that no compiled program of tune depends on; every other field is part of the programs' key."""
 
 
+def cached_program(builder):
+    """Cache a program builder ``builder(cfg, plant, ff=None, *statics)`` by `programs_key`, plant and statics.
+
+    Without a feedforward the program is built once per key and plant (and served to every cell, sensor
+    setting, seed and optimiser setting). A feedforward's weights are constants in its programs, so
+    with one it is built afresh.
+    """
+    cache = functools.lru_cache(maxsize=16)(lambda key, plant, statics: builder(key, plant, None, *statics))
+
+    @functools.wraps(builder)
+    def get(cfg, plant, ff=None, *statics):
+        return builder(cfg, plant, ff, *statics) if ff is not None else cache(programs_key(cfg), plant, statics)
+
+    return get
+
+
 def value_and_grad_fn(cfg, plant=None):
     """``(theta, keys (B,)) -> (mean cost, mean gradient)`` of a batch on the smooth sponge: the mean over seeds of
     `per_seed_value_and_grad_fn`, whose compiled program it runs (cached and shared by every cell); its ``lower``
@@ -246,16 +263,18 @@ def value_and_grad_fn(cfg, plant=None):
     return _mean_value_and_grad(per_seed_value_and_grad_fn(cfg, plant))
 
 
-def _forward_program(cfg, plant):
-    cost = _cost_of_params(cfg, plant, None)
+@cached_program
+def _forward_program(cfg, plant, ff=None):
+    cost = _cost_of_params(cfg, plant, ff)
     return jax.jit(lambda th, ks, base: jnp.mean(jax.vmap(cost, in_axes=(None, 0, None))(th, ks, base)))
 
 
 def _forward_fn(cfg, plant=None):
     plant = _axis(plant)
-    return BoundJit(_FORWARD(programs_key(cfg), plant), plant_params(cfg, plant, smooth=True))
+    return BoundJit(_forward_program(cfg, plant), plant_params(cfg, plant, smooth=True))
 
 
+@cached_program
 def _per_seed_program(cfg, plant, ff=None):
     return jax.jit(jax.vmap(jax.value_and_grad(_cost_of_params(cfg, plant, ff)), in_axes=(None, 0, None)))
 
@@ -273,8 +292,7 @@ def per_seed_value_and_grad_fn(cfg, plant=None, ff=None):
       ((1,), ['log_ki', 'log_kp'])
     """
     plant = _axis(plant)
-    program = _PER_SEED(programs_key(cfg), plant) if ff is None else _per_seed_program(cfg, plant, ff)
-    return BoundJit(program, plant_params(cfg, plant, smooth=True))
+    return BoundJit(_per_seed_program(cfg, plant, ff), plant_params(cfg, plant, smooth=True))
 
 
 def _mean_value_and_grad(per_seed):
@@ -287,10 +305,6 @@ def _mean_value_and_grad(per_seed):
     vg.lower = per_seed.lower
     return vg
 
-
-# The programs without feedforward, cached by `programs_key` and plant (a feedforward's weights are constants in its programs).
-_FORWARD = functools.lru_cache(maxsize=16)(_forward_program)
-_PER_SEED = functools.lru_cache(maxsize=16)(_per_seed_program)
 
 
 def _optimizer(cfg):
@@ -390,7 +404,6 @@ def gradient_statistics(cfg, theta: dict, n_seeds: int = 16, *, seed: int = 7, p
     for k, gk in g.items():
         m, s = float(gk.mean()), float(gk.std(ddof=1)) if n_seeds > 1 else 0.0
         out[k] = {"mean": m, "std": s, "snr": abs(m) / s if s > 0 else float("inf")}
-    v = np.asarray(v, float)
     return out | {"cost_mean": float(v.mean()), "cost_std": float(v.std(ddof=1)) if n_seeds > 1 else 0.0, "n_seeds": n_seeds}
 
 
