@@ -41,8 +41,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from typing import Literal
 from pathlib import Path
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -57,8 +57,16 @@ from ..rollout import rollout
 from .runner import check_run_folder, file_digest
 from .study import KI_RANGE, KP_RANGE, load_feedforward, model_folder, parse_reference
 from .tune_eval import benchmark, evaluate
-from .tune_grad import (TuneResult, cached_program, controller_of, gains_of, gradient_statistics, initial_theta,
-                        plant_params, tune)
+from .tune_grad import (
+    TuneResult,
+    cached_program,
+    controller_of,
+    gains_of,
+    gradient_statistics,
+    initial_theta,
+    plant_params,
+    tune,
+)
 
 __all__ = [
     "TuneConfig",
