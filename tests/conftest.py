@@ -9,9 +9,17 @@ every subprocess a test starts:
   results are bit for bit the same (tests/test_cache.py checks it on a rollout and a gradient).
   LLVM's expensive passes are off too (``--xla_llvm_disable_expensive_passes=true``, what
   `softforce.jit.fast_jit` passes): an MJX rollout compiles in about 20 % less time, runs as fast,
-  and gives the same bits (checked there too; XLA's lower ``xla_backend_optimization_level=0``
-  would save more but changes the bits, so it is not used).
-  ``SOFTFORCE_XLA_DEFAULTS=1`` runs the suite with XLA's defaults instead.
+  and gives the same bits (checked there too).
+* The suite alone compiles at XLA's lowest backend optimisation level
+  (``--xla_backend_optimization_level=0``, what ``jax_disable_most_optimizations`` sets): a third less
+  compile time over the suite (docs/performance.md). Unlike the two flags above it changes bits: a
+  result differs from the user's (XLA's default level 3) at float32 rounding
+  (tests/test_cache.py `test_the_suites_optimisation_level_moves_results_only_at_float32_rounding`),
+  which the study cell's 0.1 N force resolution can turn into one resolution step in a few samples.
+  Every comparison inside the suite compiles both sides at the same level. The one promise of equal
+  bits between two different programs (a sweep spread over one device or four, docs/determinism.md)
+  is checked at the user's level (`run_on_devices(..., users_level=True)` in tests/test_sweep.py).
+  ``SOFTFORCE_XLA_DEFAULTS=1`` runs the suite with XLA's defaults instead (all three off).
 * One persistent compilation cache for the whole run (`softforce._cache`), in a new empty folder:
   the run starts cold, as CI does, and a program that several tests, workers or subprocesses build
   is compiled once. ``SOFTFORCE_TEST_CACHE_DIR=DIR`` keeps it in DIR instead, across runs.
@@ -25,13 +33,16 @@ writes it as JSON (benchmarks/bench_suite.py reads that).
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 import tempfile
 import time
 
-_SUITE_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_llvm_disable_expensive_passes=true"
+_SUITE_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0"
+USERS_OPTIMISATION_LEVEL = 3
+"""XLA's default ``xla_backend_optimization_level``: what a user's program compiles at."""
 if (os.environ.get("SOFTFORCE_XLA_DEFAULTS", "").strip().lower() in ("", "0", "false", "no", "off")
         and "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", "")):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_SUITE_XLA_FLAGS}".strip()
@@ -62,9 +73,15 @@ def pytest_unconfigure(config):
         shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
-def _run_on_devices(script: str, n_devices: int, *args: str, timeout: int = 300) -> str:
-    """Run `script` (``python -c``) in a fresh process that sees `n_devices` CPU devices; its stdout."""
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n_devices}".strip()
+def _run_on_devices(script: str, n_devices: int, *args: str, timeout: int = 300, users_level: bool = False) -> str:
+    """Run `script` (``python -c``) in a fresh process that sees `n_devices` CPU devices; its stdout.
+
+    `users_level`: compile at XLA's default optimisation level, the user's, not the suite's level 0.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if users_level:
+        flags = re.sub(r"--xla_backend_optimization_level=\S*", "", flags)
+    flags = f"{flags} --xla_force_host_platform_device_count={n_devices}".strip()
     env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     p = subprocess.run([sys.executable, "-c", script, *map(str, args)], env=env, capture_output=True, text=True, timeout=timeout)
     assert p.returncode == 0, p.stderr[-3000:]

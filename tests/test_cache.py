@@ -23,6 +23,8 @@ from softforce.control import PIController, PIParams
 from softforce.plants import AxisPlant
 from softforce.rollout import rollout
 
+from conftest import USERS_OPTIMISATION_LEVEL
+
 _LINE = re.compile(r"^compilation: ([0-9.]+) s \((\d+) programs, (\d+) from the cache\)$", re.M)
 
 
@@ -111,37 +113,64 @@ def test_a_changed_plant_parameter_recompiles_and_a_warm_run_matches_the_cold_on
     np.testing.assert_array_equal(f_warm, f_cold)
 
 
-@pytest.mark.parametrize("option", ["xla_cpu_use_fusion_emitters", "xla_llvm_disable_expensive_passes"])
-def test_the_suites_xla_flag_changes_no_bits(option):
-    """The suite (tests/conftest.py), softforce (`softforce._startup`) and its jobs (`softforce.jit.fast_jit`)
-    compile with the CPU fusion emitters off and LLVM's expensive passes off; XLA's defaults give the same
-    bits on a closed-loop rollout and its gradient."""
+def _closed_loop(opts, *, ideal_sensor=False):
+    """A closed-loop PI rollout's trace and the gradient of its force MSE (N^2), compiled with `opts`."""
     import jax.numpy as jnp
 
     from softforce.contact import default_sponge
+    from softforce.sensors import SensorParams
 
-    if jax.default_backend() != "cpu":
-        pytest.skip("a CPU compiler option")
     plant = AxisPlant()
     params = plant.default_params()
+    if ideal_sensor:
+        params = params.replace(sensor=SensorParams.ideal())
     smooth = params.replace(contact=default_sponge(smooth=True))
     ref = tr.sinusoid(3.0, 0.25, n_samples=300)
     key = jax.random.key(3)
 
-    def cost(gains, k):  # the force MSE (N^2) through the closed loop, as gradient tuning differentiates it
+    def cost(gains, k):  # as gradient tuning differentiates it
         out = rollout(plant, smooth, PIController(), PIParams(*gains), k, force_ref=ref)
         return jnp.mean(jnp.square(out.trace.force_ref_n - out.trace.force_n))
 
-    def run(value):
-        opts = {option: value}
-        trace = jax.jit(lambda k: rollout(plant, params, PIController(), PIParams(1e-3, 1e-2), k, force_ref=ref).trace,
-                        compiler_options=opts)(key)
-        grad = jax.jit(jax.grad(cost), compiler_options=opts)((1e-3, 1e-2), key)
-        assert all(np.isfinite(g) and g != 0.0 for g in grad)
-        return jax.tree_util.tree_leaves((trace, grad))
+    trace = jax.jit(lambda k: rollout(plant, params, PIController(), PIParams(1e-3, 1e-2), k, force_ref=ref).trace,
+                    compiler_options=opts)(key)
+    grad = jax.jit(jax.grad(cost), compiler_options=opts)((1e-3, 1e-2), key)
+    assert all(np.isfinite(g) and g != 0.0 for g in grad)
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves((trace, grad))]
 
-    for a, b in zip(run(True), run(False)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+_USERS = {"xla_backend_optimization_level": USERS_OPTIMISATION_LEVEL}
+
+
+@pytest.mark.parametrize("option", ["xla_cpu_use_fusion_emitters", "xla_llvm_disable_expensive_passes"])
+def test_the_suites_xla_flag_changes_no_bits(option):
+    """softforce (`softforce._startup`), its jobs (`softforce.jit.fast_jit`) and the suite compile with the CPU
+    fusion emitters off and LLVM's expensive passes off; at the user's optimisation level XLA's defaults give
+    the same bits on a closed-loop rollout and its gradient."""
+    if jax.default_backend() != "cpu":
+        pytest.skip("a CPU compiler option")
+    for a, b in zip(_closed_loop(_USERS | {option: True}), _closed_loop(_USERS | {option: False})):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_the_suites_optimisation_level_moves_results_only_at_float32_rounding():
+    """The suite compiles at XLA's backend optimisation level 0 (tests/conftest.py), users at level 3. A 300-step
+    closed-loop rollout and its gradient agree to float32 rounding accumulated over the loop: each signal within
+    5e-5 of its peak (1.3e-5 measured), the gradient within 1e-4 relative; flags and statuses equal.
+
+    With an ideal sensor: the study cell's 0.1 N force resolution can turn a rounding difference into one
+    resolution step in a few samples (9 of 400 on an MJX rollout, docs/performance.md).
+    """
+    if jax.default_backend() != "cpu":
+        pytest.skip("a CPU compiler option")
+    suite = _closed_loop({"xla_backend_optimization_level": 0}, ideal_sensor=True)
+    users = _closed_loop(_USERS, ideal_sensor=True)
+    for a, b in zip(suite[:-2], users[:-2]):
+        if not np.issubdtype(b.dtype, np.floating):
+            np.testing.assert_array_equal(a, b)
+        else:
+            assert np.max(np.abs(a - b)) <= 5e-5 * np.max(np.abs(b)), (np.max(np.abs(a - b)), np.max(np.abs(b)))
+    np.testing.assert_allclose(suite[-2:], users[-2:], rtol=1e-4)
 
 
 def test_compile_stats_count_a_new_program_once():

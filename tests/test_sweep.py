@@ -135,8 +135,9 @@ def _shards(stdout):
 
 
 def test_four_devices_identical_to_one(tmp_path, run_on_devices):
-    one = _shards(run_on_devices(_SCRIPT, 1, tmp_path / "one"))
-    four = _shards(run_on_devices(_SCRIPT, 4, tmp_path / "four"))
+    """The same bytes from one device and four, compiled at the user's XLA optimisation level (tests/conftest.py)."""
+    one = _shards(run_on_devices(_SCRIPT, 1, tmp_path / "one", users_level=True))
+    four = _shards(run_on_devices(_SCRIPT, 4, tmp_path / "four", users_level=True))
     assert one == ["1", "1", "6", "6"]  # one device: the chunk of 6 unpadded
     assert four == ["4", "4", "2", "8"]  # four devices: padded to 8, 2 rows a device
     a = (tmp_path / "one" / "results.csv").read_bytes()
