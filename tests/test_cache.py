@@ -6,6 +6,7 @@ bits; a program whose baked-in plant parameter changed must be compiled again an
 answer.
 """
 
+import functools
 import json
 import os
 import re
@@ -113,17 +114,22 @@ def test_a_changed_plant_parameter_recompiles_and_a_warm_run_matches_the_cold_on
     np.testing.assert_array_equal(f_warm, f_cold)
 
 
-def _closed_loop(opts, *, ideal_sensor=False):
-    """A closed-loop PI rollout's trace and the gradient of its force MSE (N^2), compiled with `opts`."""
+@functools.lru_cache(maxsize=None)
+def _closed_loop(level: int, fusion_emitters: bool = False, expensive_passes_off: bool = True):
+    """A 300-step closed-loop PI rollout's trace (ideal sensor) and the gradient of its force MSE (N^2).
+
+    Compiled at XLA backend optimisation level `level`, with the CPU fusion emitters and LLVM's expensive
+    passes as given (the defaults: what softforce and the suite set); cached, so the tests below share runs.
+    """
     import jax.numpy as jnp
 
     from softforce.contact import default_sponge
     from softforce.sensors import SensorParams
 
+    opts = {"xla_backend_optimization_level": level, "xla_cpu_use_fusion_emitters": fusion_emitters,
+            "xla_llvm_disable_expensive_passes": expensive_passes_off}
     plant = AxisPlant()
-    params = plant.default_params()
-    if ideal_sensor:
-        params = params.replace(sensor=SensorParams.ideal())
+    params = plant.default_params().replace(sensor=SensorParams.ideal())  # no 0.1 N rounding to hide a difference
     smooth = params.replace(contact=default_sponge(smooth=True))
     ref = tr.sinusoid(3.0, 0.25, n_samples=300)
     key = jax.random.key(3)
@@ -139,17 +145,15 @@ def _closed_loop(opts, *, ideal_sensor=False):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves((trace, grad))]
 
 
-_USERS = {"xla_backend_optimization_level": USERS_OPTIMISATION_LEVEL}
-
-
-@pytest.mark.parametrize("option", ["xla_cpu_use_fusion_emitters", "xla_llvm_disable_expensive_passes"])
+@pytest.mark.parametrize("option", ["fusion_emitters", "expensive_passes_off"])
 def test_the_suites_xla_flag_changes_no_bits(option):
     """softforce (`softforce._startup`), its jobs (`softforce.jit.fast_jit`) and the suite compile with the CPU
     fusion emitters off and LLVM's expensive passes off; at the user's optimisation level XLA's defaults give
     the same bits on a closed-loop rollout and its gradient."""
     if jax.default_backend() != "cpu":
         pytest.skip("a CPU compiler option")
-    for a, b in zip(_closed_loop(_USERS | {option: True}), _closed_loop(_USERS | {option: False})):
+    flipped = {"fusion_emitters": True, "expensive_passes_off": False}
+    for a, b in zip(_closed_loop(USERS_OPTIMISATION_LEVEL), _closed_loop(USERS_OPTIMISATION_LEVEL, **{option: flipped[option]})):
         np.testing.assert_array_equal(a, b)
 
 
@@ -163,8 +167,7 @@ def test_the_suites_optimisation_level_moves_results_only_at_float32_rounding():
     """
     if jax.default_backend() != "cpu":
         pytest.skip("a CPU compiler option")
-    suite = _closed_loop({"xla_backend_optimization_level": 0}, ideal_sensor=True)
-    users = _closed_loop(_USERS, ideal_sensor=True)
+    suite, users = _closed_loop(0), _closed_loop(USERS_OPTIMISATION_LEVEL)
     for a, b in zip(suite[:-2], users[:-2]):
         if not np.issubdtype(b.dtype, np.floating):
             np.testing.assert_array_equal(a, b)

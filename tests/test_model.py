@@ -410,11 +410,16 @@ np.savez(sys.argv[1], val=np.asarray(hist["val_mae_mps"]), *[np.asarray(a) for a
 """
 
 
-def test_train_seeds_shards_over_devices_to_float32_rounding(tmp_path, run_on_devices):
+def test_train_seeds_shards_over_devices_to_float32_rounding(tmp_path, run_on_devices, capsys):
+    assert len(jax.devices()) == 1  # the test's own process runs the one-device case: one subprocess fewer
     out = {}
-    for n in (1, 2):
-        assert f"SHARDS {n}" in run_on_devices(_SEEDS_SCRIPT, n, tmp_path / f"d{n}.npz")
-        out[n] = dict(np.load(tmp_path / f"d{n}.npz"))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sys, "argv", ["-", str(tmp_path / "d1.npz")])
+        exec(_SEEDS_SCRIPT, {"__name__": "__seeds__"})
+    assert "SHARDS 1" in capsys.readouterr().out
+    out[1] = dict(np.load(tmp_path / "d1.npz"))
+    assert "SHARDS 2" in run_on_devices(_SEEDS_SCRIPT, 2, tmp_path / "d2.npz")
+    out[2] = dict(np.load(tmp_path / "d2.npz"))
     assert out[1]["val"].shape == (4, 3)
     for k in out[1]:
         np.testing.assert_allclose(out[1][k], out[2][k], rtol=1e-6, atol=1e-7, err_msg=k)
