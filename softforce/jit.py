@@ -11,9 +11,12 @@ This module imports JAX only, not MJX: the jobs compile with it whichever plant 
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import jax
 
-__all__ = ["BoundJit", "cpu_compiler_options", "fast_jit"]
+__all__ = ["BoundJit", "compile_together", "cpu_compiler_options", "fast_jit"]
 
 _CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_llvm_disable_expensive_passes": True}
 
@@ -68,3 +71,40 @@ class BoundJit:
 
     def lower(self, *args):
         return self.fn.lower(*args, self.base)
+
+
+def compile_together(calls, *, max_workers: int | None = None) -> None:
+    """Compile several jitted calls at once, each in a thread of its own, before they run.
+
+    XLA compiles a program on one core, and a stage that runs several independent programs compiles
+    them one after the other, on first call. Lowered and compiled here in parallel threads, they land in
+    JAX's in-memory cache, so the calls that follow compile nothing (and run the same programs: the
+    results are the same). A call that fails to compile here is left to fail where it runs, with its
+    own message.
+
+    Args:
+      calls: ``(fn, args)`` pairs: a `jax.jit` / `fast_jit` function or a `BoundJit`, and the positional
+        arguments it will be called with.
+      max_workers: threads at most (default: the machine's CPU count).
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> double, square = jax.jit(lambda x: 2.0 * x), jax.jit(lambda x: x * x)
+      >>> compile_together([(double, (jnp.ones(3),)), (square, (jnp.ones(3),))])
+      >>> float(square(jnp.ones(3))[0])  # compiled above: nothing is compiled here
+      1.0
+    """
+    calls = list(calls)
+    if len(calls) < 2:
+        return
+
+    def compile_one(call):
+        fn, args = call
+        try:
+            fn.lower(*args).compile()
+        except Exception:  # noqa: BLE001, S110 - the real call raises it again, where it belongs
+            pass
+
+    workers = max(1, min(len(calls), max_workers or os.cpu_count() or 1))
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="softforce-compile") as pool:
+        list(pool.map(compile_one, calls))

@@ -17,14 +17,18 @@ import textwrap
 import jax
 import numpy as np
 import pytest
+from conftest import USERS_OPTIMISATION_LEVEL
 
 from softforce import trajectories as tr
-from softforce._cache import CompileStats, compile_stats, default_cache_dir, split_no_cache
+from softforce._cache import (
+    CompileStats,
+    compile_stats,
+    default_cache_dir,
+    split_no_cache,
+)
 from softforce.control import PIController, PIParams
 from softforce.plants import AxisPlant
 from softforce.rollout import rollout
-
-from conftest import USERS_OPTIMISATION_LEVEL
 
 _LINE = re.compile(r"^compilation: ([0-9.]+) s \((\d+) programs, (\d+) from the cache\)$", re.M)
 
@@ -114,7 +118,7 @@ def test_a_changed_plant_parameter_recompiles_and_a_warm_run_matches_the_cold_on
     np.testing.assert_array_equal(f_warm, f_cold)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _closed_loop(level: int, fusion_emitters: bool = False, expensive_passes_off: bool = True):
     """A 300-step closed-loop PI rollout's trace (ideal sensor) and the gradient of its force MSE (N^2).
 
@@ -189,3 +193,26 @@ def test_cache_folder_and_switch():
     assert default_cache_dir({"HOME": "/h"}).name == "jax"
     assert str(default_cache_dir({"XDG_CACHE_HOME": "/x"})) == "/x/softforce/jax"
     assert split_no_cache(["--no-cache", "sweep", "--", "--no-cache"]) == (["sweep", "--", "--no-cache"], True)
+
+
+def test_compile_together_compiles_each_program_once_and_the_calls_nothing():
+    """`softforce.jit.compile_together` (the evaluation's three programs, the two searches): every program is
+    compiled once, in its own thread, and the calls that follow reuse it; a call it cannot compile is left to
+    raise where it runs."""
+    import jax.numpy as jnp
+
+    from softforce.jit import BoundJit, compile_together, fast_jit
+
+    bound = BoundJit(fast_jit(lambda d, k, base: jnp.sum(d["a"] * base) + jax.random.uniform(k)), jnp.float32(2.0))
+    plain = jax.jit(lambda x: jnp.cumsum(x) * 3.0)
+    broken = jax.jit(lambda x: x @ x)  # (3,) @ (3,) is fine, (2, 3) @ (2, 3) is not
+    calls = [(bound, ({"a": jnp.ones(3)}, jax.random.key(0))), (plain, (jnp.arange(5.0),)), (broken, (jnp.ones((2, 3)),))]
+    before = compile_stats()
+    compile_together(calls)
+    assert (compile_stats() - before).programs == 2
+    before = compile_stats()
+    for fn, args in calls[:2]:
+        fn(*args)
+    assert (compile_stats() - before).programs == 0
+    with pytest.raises(TypeError, match="dot_general requires contracting dimensions to have the same shape"):
+        broken(jnp.ones((2, 3)))

@@ -415,7 +415,7 @@ def test_train_seeds_shards_over_devices_to_float32_rounding(tmp_path, run_on_de
     out = {}
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(sys, "argv", ["-", str(tmp_path / "d1.npz")])
-        exec(_SEEDS_SCRIPT, {"__name__": "__seeds__"})
+        exec(_SEEDS_SCRIPT, {"__name__": "__seeds__"})  # noqa: S102 - the subprocess's own script, run here
     assert "SHARDS 1" in capsys.readouterr().out
     out[1] = dict(np.load(tmp_path / "d1.npz"))
     assert "SHARDS 2" in run_on_devices(_SEEDS_SCRIPT, 2, tmp_path / "d2.npz")

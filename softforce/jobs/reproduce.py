@@ -39,6 +39,7 @@ from .._io import (
 from ..cells import DEFAULT_CELL, load_cell
 from ..config import add_config_arguments, check_fields, from_args, to_dict
 from ..errors import UsageError, check_range
+from ..jit import compile_together
 from ..plants import make_plant
 from .evaluate import (
     ac_candidate_arrays,
@@ -230,6 +231,12 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     # 3. tune the fixed-gain controllers: one batched call per controller, shape and search range
     if stage("tune"):
         search = fixed_cases_fn(tune_plant, cell, False, True)
+        first = FIXED_GAIN[0], SHAPES[0]
+        ahead = [(search, _search_args(*first, gain_candidates(first[0], cfg.n_candidates, KP_RANGE, KI_RANGE), ff, tune_keys))]
+        if not stages.done("tune_ac"):  # the actor-critic's search compiles beside the fixed-gain one
+            ahead.append((ac_cases_fn(tune_plant, cell, cfg.ac_train_trials, False, True),
+                          _ac_search_args(SHAPES[0], ac_candidates(cfg.n_candidates, cfg.seed), tune_keys)))
+        compile_together(ahead)
         best = {}
         jobs = [(n, sh) for n in FIXED_GAIN for sh in SHAPES]
         for name, shape in (tqdm(jobs, desc="tune", unit="search") if progress else jobs):
@@ -243,8 +250,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
         search = ac_cases_fn(tune_plant, cell, cfg.ac_train_trials, False, True)
         for shape in (tqdm(SHAPES, desc="tune AC", unit="search") if progress else SHAPES):
             c = ac_candidates(cfg.n_candidates, cfg.seed + (0 if shape == "sinusoid" else 1))
-            ref = _reference(shape, "old")
-            scores, _, _ = search(ac_candidate_arrays(shape, c), ref, ref, tune_keys)
+            scores, _, _ = search(*_ac_search_args(shape, c, tune_keys))
             costs = cost(host_scores(scores, shape, 0, cfg.n_candidates))
             i = int(np.argmin(costs))
             best[shape] = {k: float(v[i]) for k, v in c.items()} | {"cost": float(costs[i]), "candidates": int(len(costs))}
@@ -265,12 +271,21 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
         ac = [(v, sh, w) for v in settings for sh in SHAPES for w in WHICH]
         if progress:
             log(f"[evaluate] {len(fixed)} fixed-gain and {len(ac)} actor-critic cases x {cfg.eval_seeds} seeds on {cfg.eval_plant}")
-        f_scores, f_trace = fixed_cases_fn(eval_plant, cell, True)(*fixed_case_arrays(jobs), ff, eval_keys)
         c_ac = jax.tree_util.tree_map(
             lambda *a: jnp.concatenate(a),
             *[ac_candidate_arrays(sh, {k: np.asarray([x]) for k, x in settings[v][sh].items() if k in AC_RANGES}) for v, sh, _ in ac])
-        a_scores, a_trace, a_curve = ac_cases_fn(eval_plant, cell, cfg.ac_train_trials, True)(
-            c_ac, stack_refs([_reference(sh, "old") for _, sh, _ in ac]), stack_refs([_reference(sh, w) for _, sh, w in ac]), eval_keys)
+        pi = gains["PI/sinusoid"]
+        programs = {  # three independent programs: compiled at once, then run
+            "fixed": (fixed_cases_fn(eval_plant, cell, True), (*fixed_case_arrays(jobs), ff, eval_keys)),
+            "ac": (ac_cases_fn(eval_plant, cell, cfg.ac_train_trials, True),
+                   (c_ac, stack_refs([_reference(sh, "old") for _, sh, _ in ac]), stack_refs([_reference(sh, w) for _, sh, w in ac]),
+                    eval_keys)),
+            "check": (protocol_check_fn(eval_plant, cell, cfg.protocol_trials),
+                      (jnp.asarray(pi["kp_mps_per_n"]), jnp.asarray(pi["ki_mps_per_ns"]), _reference("sinusoid", "old"), eval_keys)),
+        }
+        compile_together(programs.values())
+        run = {name: fn(*args) for name, (fn, args) in programs.items()}
+        (f_scores, f_trace), (a_scores, a_trace, a_curve) = run["fixed"], run["ac"]
         cases = [(case, f_scores, f_trace, i) for i, case in enumerate(fixed)] + [(case, a_scores, a_trace, i) for i, case in enumerate(ac)]
         variants = {}
         for (name, shape, which), scores, trace, i in cases:
@@ -288,9 +303,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
                 arrays[f"{tag}|{suffix}"] = np.asarray(getattr(trace, field)[i])
         res["ac_variants"] = {v: variant_entry(variants[v], departures) for v, departures in
                               (("faithful", []), ("searched", ["learning rates and exploration searched over AC_RANGES"]))}
-        pi = gains["PI/sinusoid"]
-        trial, failed = protocol_check_fn(eval_plant, cell, cfg.protocol_trials)(
-            jnp.asarray(pi["kp_mps_per_n"]), jnp.asarray(pi["ki_mps_per_ns"]), _reference("sinusoid", "old"), eval_keys)
+        trial, failed = run["check"]
         # Fresh rollouts of the same PI on the same keys: the evaluation's PI row.
         trial_mean, fresh = np.asarray(trial).mean(axis=0), np.asarray(res["sinusoid"]["old"]["PI"]["mse_seeds"])
         spread = 2.0 * fresh.std() + 1e-3 * fresh.mean()
@@ -355,8 +368,7 @@ def _tune_gains(search, name, shape, n_candidates, ff, keys) -> dict:
     kp_range, ki_range, notes, total = KP_RANGE, KI_RANGE, [], 0
     for attempt in range(MAX_WIDENINGS + 1):
         c = gain_candidates(name, n_candidates, kp_range, ki_range)
-        kp, ki, ffw, _ = fixed_case_arrays([(name, c["kp"], c["ki"], None)])
-        scores, _ = search(kp, ki, ffw[0], _reference(shape, "old"), ff, keys)
+        scores, _ = search(*_search_args(name, shape, c, ff, keys))
         costs = cost(host_scores(scores, shape, 0, len(c["kp"])))
         total += len(costs)
         i = int(np.argmin(costs))
@@ -373,6 +385,18 @@ def _tune_gains(search, name, shape, n_candidates, ff, keys) -> dict:
         note = (note + "; " if note else "") + f"still on the edge ({'/'.join(edge)}) after {MAX_WIDENINGS} widenings"
     return {"kp_mps_per_n": kp_i, "ki_mps_per_ns": ki_i, "cost": float(costs[i]), "candidates": int(total),
             "kp_range": list(kp_range), "ki_range": list(ki_range), "at_edge": bool(edge), "range_note": note}
+
+
+def _search_args(name, shape, candidates, ff, keys) -> tuple:
+    """The arguments of a fixed-gain search's call (`fixed_cases_fn` with ``shared``) for `candidates`."""
+    kp, ki, ffw, _ = fixed_case_arrays([(name, candidates["kp"], candidates["ki"], None)])
+    return kp, ki, ffw[0], _reference(shape, "old"), ff, keys
+
+
+def _ac_search_args(shape, candidates, keys) -> tuple:
+    """The arguments of an actor-critic search's call (`ac_cases_fn` with ``shared``): trained and scored on the old reference."""
+    ref = _reference(shape, "old")
+    return ac_candidate_arrays(shape, candidates), ref, ref, keys
 
 
 def _entry(sc, shape, n_seeds) -> dict:
