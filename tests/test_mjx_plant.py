@@ -180,9 +180,13 @@ def test_mjx_plants_are_equal_by_their_model_file_and_settings(x64, tmp_path):
     plant = x64["plant"]
     assert MJXPlant() == plant and hash(MJXPlant()) == hash(plant)
     assert MJXPlant(dls_damping=2e-3) != plant and plant != AxisPlant()
-    xml = tmp_path / "ur10.xml"  # another file, the same bytes: the same plant
-    xml.write_bytes(open(plant.xml_path, "rb").read())
+    xml = tmp_path / "ur10.xml"  # another file, the same model: the same plant
+    text = open(plant.xml_path, encoding="utf-8").read()
+    xml.write_text(text.replace("<mujoco", "<!-- a copy -->\n<mujoco", 1), encoding="utf-8")
     assert MJXPlant(xml_path=xml) == plant
+    assert 'armature="2.0"' in text  # one joint's armature changed: another model, another plant
+    xml.write_text(text.replace('armature="2.0"', 'armature="2.5"', 1), encoding="utf-8")
+    assert MJXPlant(xml_path=xml) != plant
 
 
 @pytest.mark.slow

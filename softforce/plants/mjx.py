@@ -50,7 +50,6 @@ import hashlib
 import io
 import sys
 import warnings
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -163,6 +162,13 @@ def _step1(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     return d
 
 
+def _model_digest(m) -> str:
+    """SHA-256 of a compiled `mujoco.MjModel` (its MJB bytes): covers the files an MJCF includes and its assets."""
+    buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
+    mujoco.mj_saveModel(m, None, buf)
+    return hashlib.sha256(buf.tobytes()).hexdigest()
+
+
 class MJXPlant(Plant):
     """The UR10 pressing the sponge, simulated in MJX (see the module docstring).
 
@@ -217,7 +223,7 @@ class MJXPlant(Plant):
             raise UsageError(f"cannot load MJCF {str(path)!r}: {err}") from err
         self._check_model(m, path)
         self.xml_path = str(path)
-        self._xml_sha256 = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        self._model_sha256 = _model_digest(m)
         self.impl = impl
         self.dls_damping = float(dls_damping)
         self.hold_gain_pos_per_s = float(hold_gain_pos_per_s)
@@ -234,8 +240,8 @@ class MJXPlant(Plant):
         self._home = mjx.put_data(m, d, impl=impl)
 
     def _settings(self) -> tuple:
-        """Equal plants: the same MJCF file (its bytes) and the same settings (`softforce.plants.base.Plant`)."""
-        return (self._xml_sha256, self.impl, self.dls_damping, self.hold_gain_pos_per_s, self.hold_gain_rot_per_s)
+        """Equal plants: the same compiled model (from any file) and the same settings (`softforce.plants.base.Plant`)."""
+        return (self._model_sha256, self.impl, self.dls_damping, self.hold_gain_pos_per_s, self.hold_gain_rot_per_s)
 
     @staticmethod
     def _check_model(m, path):
