@@ -1,5 +1,6 @@
 """Identification: known sponges recovered from noisy simulated logs, preload handling, CLI, bad input."""
 
+import dataclasses
 import json
 
 import jax.numpy as jnp
@@ -134,3 +135,11 @@ def test_a_second_log_of_the_same_shape_compiles_nothing():
     fresh = identify(second, cfg)
     assert reused.params == fresh.params and reused.loss_history == fresh.loss_history
     assert reused.std_errors == fresh.std_errors
+    built = []
+    for steps in (1, 3):  # L-BFGS's first step and the later ones run one program (optax starts it with weak types)
+        jax.clear_caches()
+        before = compile_stats()
+        identify(second, dataclasses.replace(cfg, lbfgs_steps=steps))
+        spent = compile_stats() - before
+        built.append(spent.programs + spent.cache_hits)
+    assert built[0] == built[1], built

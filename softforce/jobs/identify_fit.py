@@ -354,6 +354,11 @@ def _lbfgs():
     return optax.lbfgs()
 
 
+def _strong(tree):
+    """Every leaf a strongly typed array of its own dtype (optax's L-BFGS starts with weak-typed scalars)."""
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.asarray(a).dtype), tree)
+
+
 @functools.partial(jax.jit, static_argnames=_STATIC + ("fit_d0",))
 def _lbfgs_step(x, st, u_fixed, z, fz, m, *, law_name, dt, fit_d0):
     import optax
@@ -446,7 +451,7 @@ def _identify(log, cfg, init, progress: bool) -> IdentifyResult:
         x = th | {"u_d0": u} if fit_d0 else th
         u_fixed = u
         split = _split_u if fit_d0 else (lambda t: (t, u_fixed))
-        st = _lbfgs().init(x)
+        st = _strong(_lbfgs().init(x))  # the step returns strong types: a weak-typed start would compile it twice
         for _ in range(cfg.lbfgs_steps):
             new, st, v = _lbfgs_step(x, st, u_fixed, z, fz, fit_j, **static, fit_d0=fit_d0)
             keep(v, *split(x))
