@@ -256,11 +256,11 @@ def cached_program(builder):
     return get
 
 
-def value_and_grad_fn(cfg, plant=None):
+def value_and_grad_fn(cfg, plant=None, ff=None):
     """``(theta, keys (B,)) -> (mean cost, mean gradient)`` of a batch on the smooth sponge: the mean over seeds of
     `per_seed_value_and_grad_fn`, whose compiled program it runs (cached and shared by every cell); its ``lower``
-    is that program's."""
-    return _mean_value_and_grad(per_seed_value_and_grad_fn(cfg, plant))
+    is that program's. `tune`'s step."""
+    return _mean_value_and_grad(per_seed_value_and_grad_fn(cfg, plant, ff))
 
 
 @cached_program
@@ -306,7 +306,6 @@ def _mean_value_and_grad(per_seed):
     return vg
 
 
-
 def _optimizer(cfg):
     import optax
 
@@ -334,7 +333,7 @@ def tune(cfg, *, plant=None, ff=None, progress: bool = False) -> TuneResult:
 
     from .progress import bar
 
-    vg = _mean_value_and_grad(per_seed_value_and_grad_fn(cfg, plant, ff))
+    vg = value_and_grad_fn(cfg, plant, ff)
     opt = _optimizer(cfg)
     theta = initial_theta(cfg, with_ff=ff is not None)
     state = opt.init(theta)
