@@ -271,7 +271,7 @@ def _scope(nodeid: str) -> str:
 
 
 def pytest_collection_modifyitems(session, config, items):
-    """The longest scopes first (tests/scope_durations.json, written by ``bench_suite.py --write-durations``).
+    """``e2e`` tests are ``slow`` too (pyproject.toml); then the longest scopes first (tests/scope_durations.json, written by ``bench_suite.py --write-durations``).
 
     Under ``-n 2 --dist loadscope --no-loadscope-reorder`` (pyproject.toml) a free worker takes the next
     scope in this order, so the long ones start early and the short ones fill in at the end: with
@@ -279,6 +279,9 @@ def pytest_collection_modifyitems(session, config, items):
     on one worker, while the other had finished. A scope not recorded counts as a medium one; the
     tests of a scope keep their order.
     """
+    for item in items:
+        if item.get_closest_marker("e2e") is not None:
+            item.add_marker(pytest.mark.slow)
     try:
         with open(_DURATIONS, encoding="utf-8") as f:
             seconds = json.load(f)["seconds"]

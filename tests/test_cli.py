@@ -111,8 +111,13 @@ def test_a_command_imports_only_its_own_job():
         assert name in listed and help_ in listed, name
 
 
+@pytest.mark.e2e
 def test_reproduce_killed_midway_resumes_to_the_same_results(tiny_run, tmp_path):
-    """SIGKILL a tiny reproduce once its first stages are done; the rerun resumes and matches an uninterrupted run."""
+    """SIGKILL a tiny reproduce once its first stages are done; the rerun resumes and matches an uninterrupted run.
+
+    In the fast suite: `test_reproduce_resumes_finished_stages` (a finished stage is skipped and the results
+    are the same) and tests/test_resume.py (a sweep and a training SIGKILLed midway resume to the same bytes,
+    through the same runner)."""
     import os
     import signal as sig
 

@@ -50,6 +50,7 @@ import json
 import os
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -463,9 +464,13 @@ def _blocks(page_list):
 
 
 # Each group is a class of its own: under `--dist loadscope` (pyproject.toml) a class is a scope, so xdist
-# may give the two groups to two workers.
+# may give the two groups to two workers. Running the pages is end to end (``e2e``: about 100 s of the
+# suite's 2-core time): `.ci/run` runs them after the README's command, and the README's command runs
+# `test_every_command_of_the_pages_is_accepted` and `test_readme_first_experiment_runs` instead, which
+# catch a renamed option, a refused value, a moved import and a broken first experiment in seconds.
 
 
+@pytest.mark.e2e
 class TestFirstRunPages:
     def test_run_at_a_small_scale(self, tmp_path, monkeypatch, copy_of_tiny_study):
         """README, getting started and the tune how-to (which uses the study's model), in order, in one folder.
@@ -481,6 +486,7 @@ class TestFirstRunPages:
         run_pages(groups()["first-run"], tmp_path)
 
 
+@pytest.mark.e2e
 class TestOtherPages:
     def test_run_at_a_small_scale(self, tmp_path, monkeypatch):
         """Every other how-to, in order, in one folder."""
@@ -495,6 +501,76 @@ def test_slow_blocks_run_as_written(block, tmp_path, monkeypatch):
     run_block(block, tmp_path, small=False)
 
 
+def _softforce_commands(block: Block, small: bool) -> list[str]:
+    """The ``softforce`` commands of a shell block, as written or (small) with its ``args`` and ``replace`` applied."""
+    code = block.code
+    for arg in block.get("replace") if small else ():
+        old, new = shlex.split(arg)
+        code = code.replace(old, new)
+    args = [a for arg in block.get("args") for a in shlex.split(arg)] if small else []
+    def tokens(text):
+        lexer = shlex.shlex(text, posix=True, punctuation_chars=";&|()<>")
+        lexer.whitespace_split, lexer.commenters = True, "#"
+        return [*lexer, ";"]
+
+    try:
+        toks = [t for line in logical_lines(code) for t in tokens(line)]
+    except ValueError:  # a quoted string over several lines
+        toks = tokens(code.replace("\n", ";\n"))
+    commands, words = [], []
+    for tok in toks:
+        if tok and set(tok) <= set(";&|()<>"):  # the end of a simple command
+            while words and re.fullmatch(r"\w+=\S*", words[0]):  # VAR=value softforce ...
+                words = words[1:]
+            if words and words[0] == "softforce" and not any("$" in w for w in words):  # a shell variable: run only
+                commands.append(shlex.join(words) + "".join(f" {a}" for a in args))
+            words = []
+        else:
+            words.append(tok)
+    return commands
+
+
+def test_every_command_of_the_pages_is_accepted(tmp_path, monkeypatch):
+    """Each page's ``softforce`` commands, as written and with their test directives, parse and their
+    configurations validate (``--print-config``, which runs nothing), with the pages' own config files written first; each Python block compiles and its
+    imports resolve. The fast stand-in for the pages' runs (``e2e``, above)."""
+    import ast
+
+    monkeypatch.chdir(tmp_path)
+    checked = 0
+    for block in _blocks(pages()):
+        if block.get("skip"):
+            continue
+        if block.lang in ("toml", "yaml", "json"):
+            _run_block(block, tmp_path, small=True)  # writes the file a later `--config` reads
+        elif block.lang == "python":
+            tree = ast.parse(block.code, block.where())
+            imports = ast.Module([n for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom))], [])
+            exec(compile(imports, block.where(), "exec"), {})
+            checked += 1
+        elif block.lang in ("bash", "sh", "shell"):
+            for c in {*_softforce_commands(block, small=False), *_softforce_commands(block, small=True)}:
+                words = shlex.split(c)[1:]
+                for opt, path in zip(words, words[1:]):
+                    if opt == "--cell" and path.endswith(".json") and not Path(path).exists():  # what an earlier calibrate writes
+                        Path(path).parent.mkdir(parents=True, exist_ok=True)
+                        shutil.copyfile(ROOT / "assets" / "cells" / "study.json", path)
+                if words[:1] == ["info"] or "--help" in words:
+                    rc, text = run_cli(words)
+                else:
+                    rc, text = run_cli([*words, "--print-config"])
+                assert rc == 0, f"{block.where()}: `{c}` is refused:\n{text[-2000:]}"
+                checked += 1
+    assert checked >= 30, checked
+
+
+def test_readme_first_experiment_runs():
+    """The README's first Python block, as written (AxisPlant, 64 gains x 3300 samples): the first thing a user runs."""
+    block = next(b for b in parse("README.md") if isinstance(b, Block) and b.lang == "python")
+    printed = run_block(block, ROOT)
+    assert printed.strip(), "the README's first experiment prints nothing"
+
+
 def test_every_block_is_run_or_says_why():
     for b in _blocks(pages()):
         for name in ("skip", "slow"):
@@ -504,6 +580,7 @@ def test_every_block_is_run_or_says_why():
         assert runnable or b.get("skip"), f"{b.where()}: a ```{b.lang or '(no language)'} block neither runs nor says why"
 
 
+@pytest.mark.e2e
 def test_readme_first_experiment_on_the_mjx_plant():
     """The README's `sf.MJXPlant()` hint, under its plain `jax.jit`, on a CPU with XLA's default flags, at 8 gains x
     100 samples: the plant turns XLA's fast CPU path on (with the fusion emitters on this ran 11 s after
