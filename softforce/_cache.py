@@ -133,6 +133,7 @@ def enable_compilation_cache(dir: str | os.PathLike | None = None, *, min_compil
     current = jax.config.jax_compilation_cache_dir
     if current is not None and Path(current) != path:
         cc.reset_cache()  # the cache object is built once per process, on its first use
+    jax.config.update("jax_enable_compilation_cache", True)  # again, after a `start_cli_cache(no_cache=True)`
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)  # no size floor: every program qualifies
@@ -169,7 +170,9 @@ def start_cli_cache(no_cache: bool = False) -> Path | None:
       The cache folder, or None when the cache is off.
 
     Examples:
-      >>> start_cli_cache(no_cache=True) is None  # counting only
+      >>> start_cli_cache(no_cache=True) is None  # counting only; the process's cache is off until enabled again
+      True
+      >>> enable_compilation_cache() == default_cache_dir().absolute()  # doctest: +SKIP
       True
     """
     import sys

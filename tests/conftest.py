@@ -120,6 +120,17 @@ def tiny_study(tmp_path_factory):
     return out
 
 
+@pytest.fixture(autouse=True)
+def _the_suites_cache():
+    """After each test, the suite's persistent cache again, if the test turned it off or moved it (an in-process
+    ``softforce ... --no-cache``, `start_cli_cache`'s doctest): the rest of the worker's tests share it."""
+    yield
+    import jax
+
+    if not jax.config.jax_enable_compilation_cache or jax.config.jax_compilation_cache_dir != os.environ[_SESSION_CACHE_ENV]:
+        enable_compilation_cache(os.environ[_SESSION_CACHE_ENV])
+
+
 @pytest.fixture
 def copy_of_tiny_study(tiny_study):
     """`copy_of_tiny_study(dest)`: copy the shared tiny study run to `dest` (a new folder); `dest`."""

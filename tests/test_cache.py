@@ -13,6 +13,7 @@ import re
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -24,7 +25,9 @@ from softforce._cache import (
     CompileStats,
     compile_stats,
     default_cache_dir,
+    enable_compilation_cache,
     split_no_cache,
+    start_cli_cache,
 )
 from softforce.control import PIController, PIParams
 from softforce.plants import AxisPlant
@@ -52,7 +55,12 @@ def _sweep(out, cache_dir, *extra):
     return (out / "results.csv").read_bytes(), (int(lines[0][1]), int(lines[0][2]))
 
 
+@pytest.mark.e2e
 def test_cli_warm_cache_gives_the_cold_run_bit_for_bit(tmp_path):
+    """Three `softforce sweep` processes on one cache folder: cold, warm (the same bytes, programs loaded) and
+    ``--no-cache`` (nothing loaded, the same bytes). In the fast suite: the cold/warm/changed-cell rollouts of
+    `test_a_changed_plant_parameter_recompiles_and_a_warm_run_matches_the_cold_one` (fresh processes on one
+    cache) and `test_cache_folder_and_switch` (the folder and ``--no-cache``)."""
     cache = tmp_path / "cache"
     cold, (n_cold, hits_cold) = _sweep(tmp_path / "cold", cache)
     assert hits_cold == 0 and n_cold > 0 and any(cache.iterdir())  # the CLI turns the cache on by default
@@ -193,6 +201,13 @@ def test_cache_folder_and_switch():
     assert default_cache_dir({"HOME": "/h"}).name == "jax"
     assert str(default_cache_dir({"XDG_CACHE_HOME": "/x"})) == "/x/softforce/jax"
     assert split_no_cache(["--no-cache", "sweep", "--", "--no-cache"]) == (["sweep", "--", "--no-cache"], True)
+    suites = os.environ["SOFTFORCE_CACHE_DIR"]  # tests/conftest.py: the CLI's folder is the suite's
+    assert start_cli_cache() == Path(suites).absolute() and jax.config.jax_enable_compilation_cache
+    try:
+        assert start_cli_cache(no_cache=True) is None and not jax.config.jax_enable_compilation_cache
+    finally:
+        enable_compilation_cache(suites)
+    assert jax.config.jax_enable_compilation_cache  # on again (it once stayed off for the rest of the process)
 
 
 def test_compile_together_compiles_each_program_once_and_the_calls_nothing():

@@ -188,7 +188,11 @@ def mjx_run():
     return outs, (n, at, loss, nan_at)
 
 
+@pytest.mark.e2e
 def test_mjx_plant_survives_and_flags_every_fault(mjx_run):
+    """Every fault at once on a float32 MJX batch. In the fast suite: the same faults on the axis plant for each
+    controller (`test_every_fault_is_survived_and_flagged`), and tests/test_mjx_plant.py's NaN and absurd
+    commands flagged on the MJX plant (float64)."""
     (out, again), (n, at, loss, nan_at) = mjx_run
     assert out.trace.force_n.shape == (NAN_CELL + 1, n)
     assert out.trace.z_m.dtype == np.float32  # the default dtype's MJX batch (test_mjx_plant.py runs float64)

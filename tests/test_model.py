@@ -410,7 +410,10 @@ np.savez(sys.argv[1], val=np.asarray(hist["val_mae_mps"]), *[np.asarray(a) for a
 """
 
 
+@pytest.mark.e2e
 def test_train_seeds_shards_over_devices_to_float32_rounding(tmp_path, run_on_devices, capsys):
+    """`train_seeds` over 1 device and 4 (a fresh process). In the fast suite: `test_vmap_over_seeds` (the seeds'
+    vmap equals each seed alone) and tests/test_collect.py's two devices against one (sharding over devices)."""
     assert len(jax.devices()) == 1  # the test's own process runs the one-device case: one subprocess fewer
     out = {}
     with pytest.MonkeyPatch.context() as mp:

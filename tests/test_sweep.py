@@ -134,8 +134,11 @@ def _shards(stdout):
     return [line for line in stdout.splitlines() if line.startswith("SHARDS")][0].split()[1:]
 
 
+@pytest.mark.e2e
 def test_four_devices_identical_to_one(tmp_path, run_on_devices):
-    """The same bytes from one device and four, compiled at the user's XLA optimisation level (tests/conftest.py)."""
+    """The same bytes from one device and four, compiled at the user's XLA optimisation level (tests/conftest.py).
+
+    In the fast suite: tests/test_collect.py's two devices against one (the same sharded runner, the same bytes)."""
     one = _shards(run_on_devices(_SCRIPT, 1, tmp_path / "one", users_level=True))
     four = _shards(run_on_devices(_SCRIPT, 4, tmp_path / "four", users_level=True))
     assert one == ["1", "1", "6", "6"]  # one device: the chunk of 6 unpadded

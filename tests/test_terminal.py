@@ -3,7 +3,9 @@ a word before a GPU-sized run on a CPU, and a warning where MJX on a CPU would c
 under a plain `jax.jit` is timed by tests/test_docs.py::test_readme_first_experiment_on_the_mjx_plant).
 
 Commands run in fresh processes where what matters is set when a process starts (stdout of an import,
-XLA's log level and flags); the progress rule is checked in-process with stand-in streams.
+XLA's log level and flags): those are ``e2e`` (CI runs them after the fast suite), and the fast suite checks
+the start-up rules they rest on in-process (`test_start_up_rules`). The progress rule is checked in-process
+with stand-in streams.
 """
 
 import io
@@ -13,6 +15,7 @@ import re
 import subprocess
 import sys
 
+import jax
 import pytest
 
 from softforce import _startup
@@ -35,6 +38,38 @@ def _python(code: str, timeout: int = 300, **env) -> subprocess.CompletedProcess
     return subprocess.run([sys.executable, "-c", code], env=_clean_env(**env), capture_output=True, text=True, timeout=timeout)
 
 
+def test_start_up_rules(monkeypatch):
+    """In-process, what the fresh-process checks below rest on: ``import softforce`` sets XLA's log level before
+    JAX loads and leaves a user's own; the fast CPU path is turned on only before JAX starts; an MJX plant made
+    in user code where it is off warns once, and one made by softforce's jobs not at all."""
+    import warnings
+
+    import softforce
+    from softforce.jobs.collect import _collect_fn
+    from softforce.plants import mjx
+
+    lines = [line.strip() for line in open(softforce.__file__, encoding="utf-8").read().splitlines()]
+    imports = [i for i, line in enumerate(lines) if line.startswith(("import ", "from ")) and "_startup" not in line
+               and "__future__" not in line]
+    assert next(i for i, line in enumerate(lines) if line.startswith("_startup.configure()")) < imports[0]
+    monkeypatch.delitem(sys.modules, "jaxlib")
+    env = {}
+    assert _startup.configure(env) == {"TF_CPP_MIN_LOG_LEVEL": "3"} and env == {"TF_CPP_MIN_LOG_LEVEL": "3"}
+    assert _startup.configure({"TF_CPP_MIN_LOG_LEVEL": "1"}) == {}
+    monkeypatch.undo()
+    assert _startup.configure({}) == {}  # XLA is loaded: too late
+    assert _startup.fast_cpu_path({}, started=True) is False
+    monkeypatch.setenv("XLA_FLAGS", re.sub(r"--xla_cpu_use_fusion_emitters=\S*", "", os.environ.get("XLA_FLAGS", "")))
+    monkeypatch.setattr(mjx, "_WARNED", [])
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        _collect_fn("mjx", tuple(jax.devices()))
+        assert not w  # softforce's jobs compile with fast_jit
+        mjx.MJXPlant(), mjx.MJXPlant()
+    assert len(w) == 1 and "fast_jit" in str(w[0].message) and w[0].filename == __file__
+
+
+@pytest.mark.e2e
 def test_mjx_import_prints_nothing():
     """mujoco.mjx prints 'Failed to import warp' on stdout when Warp is missing: softforce's commands do not."""
     p = subprocess.run([sys.executable, "-m", "softforce", "info"], env=_clean_env(), capture_output=True, text=True, timeout=300)
@@ -45,6 +80,7 @@ def test_mjx_import_prints_nothing():
     assert p.returncode == 0 and p.stdout == "" and p.stderr == "", (p.stdout, p.stderr)
 
 
+@pytest.mark.e2e
 def test_xla_constant_folding_alarm_is_not_printed():
     """A reduction over a large captured constant makes XLA log 'Constant folding ... > 1s' (an identify of a
     10^6-row log printed 45 such lines); imported first, softforce keeps XLA's C++ log to fatal errors."""
@@ -60,6 +96,7 @@ def test_xla_constant_folding_alarm_is_not_printed():
     assert _startup.configure({"TF_CPP_MIN_LOG_LEVEL": "1"}) == {}  # the user's own level stays
 
 
+@pytest.mark.e2e
 def test_mjx_plant_after_jax_started_warns_once():
     """Made where JAX has started, the plant cannot turn the fast path on: the user's code gets one warning naming
     fast_jit, softforce's jobs (which compile with fast_jit) none."""
