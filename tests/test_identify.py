@@ -131,15 +131,14 @@ def test_a_second_log_of_the_same_shape_compiles_nothing():
     before = compile_stats()
     reused = identify(second, cfg)
     assert (compile_stats() - before).programs == 0
-    jax.clear_caches()
-    fresh = identify(second, cfg)
-    assert reused.params == fresh.params and reused.loss_history == fresh.loss_history
-    assert reused.std_errors == fresh.std_errors
     built = []
-    for steps in (1, 3):  # L-BFGS's first step and the later ones run one program (optax starts it with weak types)
+    for steps in (cfg.lbfgs_steps, 1):  # L-BFGS's first step and the later ones run one program (optax starts it weak-typed)
         jax.clear_caches()
         before = compile_stats()
-        identify(second, dataclasses.replace(cfg, lbfgs_steps=steps))
+        fresh = identify(second, dataclasses.replace(cfg, lbfgs_steps=steps))
         spent = compile_stats() - before
         built.append(spent.programs + spent.cache_hits)
+        if steps == cfg.lbfgs_steps:
+            assert reused.params == fresh.params and reused.loss_history == fresh.loss_history
+            assert reused.std_errors == fresh.std_errors
     assert built[0] == built[1], built

@@ -37,7 +37,7 @@ Examples:
   >>> import jax
   >>> plant = MJXPlant()
   >>> params = plant.default_params()
-  >>> state = plant.reset(params, jax.random.key(0))
+  >>> state = fast_jit(plant.reset)(params, jax.random.key(0))   # jitted: one program, not one per operation
   >>> state, obs = fast_jit(plant.step)(params, state, 0.0)
   >>> round(float(obs.force_true_n), 1)     # the preload force, held: k_eq * 6 mm
   7.8
