@@ -172,7 +172,7 @@ def start_cli_cache(no_cache: bool = False) -> Path | None:
     Examples:
       >>> start_cli_cache(no_cache=True) is None  # counting only; the process's cache is off until enabled again
       True
-      >>> enable_compilation_cache() == default_cache_dir().absolute()  # doctest: +SKIP
+      >>> enable_compilation_cache() == default_cache_dir().absolute()  # on again, in the per-user folder
       True
     """
     import sys

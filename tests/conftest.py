@@ -282,7 +282,8 @@ def _scope(nodeid: str) -> str:
 
 
 def pytest_collection_modifyitems(session, config, items):
-    """``e2e`` tests are ``slow`` too (pyproject.toml); then the longest scopes first (tests/scope_durations.json, written by ``bench_suite.py --write-durations``).
+    """``e2e`` tests are ``slow`` too (pyproject.toml); then the longest scopes first (tests/scope_durations.json,
+    written by ``bench_suite.py --write-durations``).
 
     Under ``-n 2 --dist loadscope --no-loadscope-reorder`` (pyproject.toml) a free worker takes the next
     scope in this order, so the long ones start early and the short ones fill in at the end: with

@@ -46,6 +46,7 @@ import contextlib
 import dataclasses
 import datetime
 import io
+import itertools
 import json
 import os
 import re
@@ -551,7 +552,7 @@ def test_every_command_of_the_pages_is_accepted(tmp_path, monkeypatch):
         elif block.lang in ("bash", "sh", "shell"):
             for c in {*_softforce_commands(block, small=False), *_softforce_commands(block, small=True)}:
                 words = shlex.split(c)[1:]
-                for opt, path in zip(words, words[1:]):
+                for opt, path in itertools.pairwise(words):
                     if opt == "--cell" and path.endswith(".json") and not Path(path).exists():  # what an earlier calibrate writes
                         Path(path).parent.mkdir(parents=True, exist_ok=True)
                         shutil.copyfile(ROOT / "assets" / "cells" / "study.json", path)

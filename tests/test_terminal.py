@@ -14,13 +14,14 @@ import os
 import re
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import pytest
 
 from softforce import _startup
-from softforce.errors import UsageError
 from softforce.cli import COMMANDS, build_parser
+from softforce.errors import UsageError
 from softforce.jobs import progress
 from softforce.jobs.reproduce import SCALES, reproduce
 
@@ -48,7 +49,7 @@ def test_start_up_rules(monkeypatch):
     from softforce.jobs.collect import _collect_fn
     from softforce.plants import mjx
 
-    lines = [line.strip() for line in open(softforce.__file__, encoding="utf-8").read().splitlines()]
+    lines = [line.strip() for line in Path(softforce.__file__).read_text(encoding="utf-8").splitlines()]
     imports = [i for i, line in enumerate(lines) if line.startswith(("import ", "from ")) and "_startup" not in line
                and "__future__" not in line]
     assert next(i for i, line in enumerate(lines) if line.startswith("_startup.configure()")) < imports[0]
