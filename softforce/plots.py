@@ -22,7 +22,7 @@ import numpy as np
 
 from ._io import atomic_savefig
 
-__all__ = ["Loop", "hysteresis", "position_tracking", "force_tracking"]
+__all__ = ["Loop", "fixed_layout", "force_tracking", "hysteresis", "position_tracking"]
 
 DEPTH_LABEL = "depth below the undeformed sponge top (mm)"
 FORCE_LABEL = "force (N, zeroed at trial start)"
@@ -56,8 +56,36 @@ def _figure(nrows: int, ncols: int, size_in):
     return fig, fig.subplots(nrows, ncols, squeeze=False)
 
 
-def _save(fig, path, dpi: int = 90) -> None:
-    fig.tight_layout()
+def fixed_layout(fig, *, left_in: float = 0.95, right_in: float = 0.15, top_in: float = 0.55, bottom_in: float = 0.5,
+                 hspace_in: float = 0.35, wspace_in: float = 0.8) -> None:
+    """Margins and gaps of a grid of axes, in inches: what ``fig.tight_layout()`` finds for the tracking grids,
+    without its measuring pass (a third of the time to draw a 5 x 2 grid).
+
+    Args:
+      fig: a figure whose axes form one grid (``fig.subplots``).
+      left_in, right_in, top_in, bottom_in: the figure's margins (in); the top one holds a suptitle.
+      hspace_in, wspace_in: the gaps between rows and between columns (in).
+
+    Examples:
+      >>> fig, axes = _figure(3, 2, (11, 7.2))
+      >>> fixed_layout(fig)
+      >>> round(float(fig.subplotpars.left), 4), round(float(fig.subplotpars.top), 4)
+      (0.0864, 0.9236)
+    """
+    w, h = fig.get_size_inches()
+    nrows, ncols = fig.axes[0].get_subplotspec().get_gridspec().get_geometry()
+    axes_h = (h - top_in - bottom_in - (nrows - 1) * hspace_in) / nrows
+    axes_w = (w - left_in - right_in - (ncols - 1) * wspace_in) / ncols
+    fig.subplots_adjust(left=left_in / w, right=1 - right_in / w, top=1 - top_in / h, bottom=bottom_in / h,
+                        hspace=hspace_in / axes_h, wspace=wspace_in / axes_w)
+
+
+def _save(fig, path, dpi: int = 90, *, grid: dict | None = None) -> None:
+    """Write `fig` to `path`: laid out by `fixed_layout` with `grid`'s margins, else by ``tight_layout``."""
+    if grid is None:
+        fig.tight_layout()
+    else:
+        fixed_layout(fig, **grid)
     with atomic_savefig(path) as tmp:
         fig.savefig(tmp, dpi=dpi)
 
@@ -114,7 +142,7 @@ def position_tracking(path, t_s, rows, *, title: str = "") -> None:
         ax.set_xlabel("time (s)")
     if title:
         fig.suptitle(title, fontsize=10)
-    _save(fig, path)
+    _save(fig, path, grid={"top_in": 0.45 if title else 0.15})
 
 
 def force_tracking(path, t_s, rows, *, title: str = "") -> None:
@@ -142,4 +170,4 @@ def force_tracking(path, t_s, rows, *, title: str = "") -> None:
         ax.set_xlabel("time (s)")
     if title:
         fig.suptitle(title, fontsize=10)
-    _save(fig, path)
+    _save(fig, path, grid={"top_in": 0.65 if title else 0.35, "hspace_in": 0.55})  # each row has titles

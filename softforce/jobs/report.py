@@ -13,6 +13,7 @@ import numpy as np
 
 from .. import trajectories as tr
 from .._io import atomic_savefig
+from ..plots import fixed_layout
 from .findings import ALPHA, FINDINGS
 from .study import CONTROLLERS, SHAPES, STUDY_FIGURES
 
@@ -143,7 +144,7 @@ def write_plots(out: Path, r, traces) -> None:
             axes[-1, 0].set_xlabel("time (s)")
             axes[-1, 1].set_xlabel("time (s)")
             fig.suptitle(f"Force tracking, {shape}, {which} reference (seed 0, {r['plant']} plant, cell {r['cell']['name']})")
-            fig.tight_layout()
+            fixed_layout(fig, left_in=0.9, top_in=0.5, hspace_in=0.2, wspace_in=0.75)  # sharex: no tick labels between rows
             with atomic_savefig(out / f"tracking_{shape}_{which}.png") as tmp:
                 fig.savefig(tmp, dpi=90)
             plt.close(fig)
