@@ -63,8 +63,12 @@ def fixed_layout(fig, *, left_in: float = 0.95, right_in: float = 0.15, top_in: 
 
     Args:
       fig: a figure whose axes form one grid (``fig.subplots``).
-      left_in, right_in, top_in, bottom_in: the figure's margins (in); the top one holds a suptitle.
-      hspace_in, wspace_in: the gaps between rows and between columns (in).
+      left_in: left margin (in), room for two-line y labels and their ticks.
+      right_in: right margin (in).
+      top_in: top margin (in), room for a suptitle.
+      bottom_in: bottom margin (in), room for the x label.
+      hspace_in: gap between rows (in).
+      wspace_in: gap between columns (in), room for the right column's y label.
 
     Examples:
       >>> fig, axes = _figure(3, 2, (11, 7.2))
