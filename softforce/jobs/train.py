@@ -60,6 +60,7 @@ from ..dataset import Dataset, Scaler, make_dataset
 from ..errors import SoftforceError, UsageError
 from ..logs import LogConventions, read_log
 from ..model import SpongeModel, predict, save_model
+from ..plots import fixed_layout
 from ..training import HISTORY_KEYS, TrainConfig, check_history, make_trainer
 from .runner import check_run_folder, file_digest
 
@@ -397,16 +398,19 @@ def _write_history(path: Path, history: dict) -> None:
 # --------------------------------------------------------------------------- plots
 
 
-def _figure(nrows, ncols, size):
+def _figure(nrows, ncols, size, layout=None):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=size, layout="constrained")
+    fig = Figure(figsize=size, layout=layout)
     FigureCanvasAgg(fig)
     return fig, fig.subplots(nrows, ncols, squeeze=False)
 
 
-def _save(fig, path: Path) -> None:
+def _save(fig, path: Path, **margins_in) -> None:
+    """Write `fig`, laid out with `softforce.plots.fixed_layout`'s margins (in) unless it has a layout engine."""
+    if fig.get_layout_engine() is None:
+        fixed_layout(fig, **margins_in)
     with _io.atomic_savefig(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
 
@@ -423,7 +427,7 @@ def _plots(out_dir: Path, model, ds: Dataset, history: dict) -> None:
     ax[1, 0].plot(tr.t, tr.fz_filt, lw=1.2, label="filtered")
     ax[1, 0].set_ylabel("force fz (N)")
     ax[1, 0].set_xlabel("time (s)")
-    _save(fig, out_dir / "inputs_filtered.png")
+    _save(fig, out_dir / "inputs_filtered.png", left_in=0.75, top_in=0.35, hspace_in=0.45)
 
     xs, ys = ds.scaled("train")
     fig, ax = _figure(1, 4, (12, 3))
@@ -431,10 +435,10 @@ def _plots(out_dir: Path, model, ds: Dataset, history: dict) -> None:
         ax[0, j].hist(col, bins=60, color=f"C{j}")
         ax[0, j].set_title(f"{name} (scaled)")
     ax[0, 0].set_ylabel("training samples")
-    _save(fig, out_dir / "features_scaled.png")
+    _save(fig, out_dir / "features_scaled.png", left_in=0.8, top_in=0.35, bottom_in=0.35, wspace_in=0.55)
 
     ep = np.arange(1, len(history["train_loss"]) + 1)
-    fig, ax = _figure(1, 2, (11, 4))
+    fig, ax = _figure(1, 2, (11, 4), layout="constrained")  # log axes' tick labels vary in width with the data
     ax[0, 0].semilogy(ep, history["train_loss"], label="train")
     ax[0, 0].semilogy(ep, history["val_loss"], label="validation")
     ax[0, 0].set_xlabel("epoch")
@@ -473,7 +477,7 @@ def _plots(out_dir: Path, model, ds: Dataset, history: dict) -> None:
     ax[1, 1].set_xlabel("time (s)")
     ax[1, 1].set_ylabel("error (mm/s)")
     ax[1, 1].set_title("prediction error, whole sequence")
-    _save(fig, out_dir / "predictions.png")
+    _save(fig, out_dir / "predictions.png", left_in=0.95, top_in=0.35, hspace_in=0.85, wspace_in=0.95)
 
 
 # --------------------------------------------------------------------------- command line
