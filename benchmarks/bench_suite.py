@@ -79,11 +79,19 @@ def scope_of(nodeid: str) -> str:
 
 
 def write_durations(r: dict) -> None:
-    """Write `DURATIONS` from a report: seconds (setup + call + teardown) per scope, largest first."""
+    """Update `DURATIONS` from a report: seconds (setup + call + teardown) per scope, largest first.
+
+    Scopes the report did not run keep their recorded seconds, so a run of one tier (``-m e2e``, say)
+    leaves the other's order as it was.
+    """
     per: dict[str, float] = {}
     for nodeid, t in r["tests"].items():
         per[scope_of(nodeid)] = per.get(scope_of(nodeid), 0.0) + t["duration_s"]
-    rows = dict(sorted(((k, round(v, 1)) for k, v in per.items()), key=lambda kv: -kv[1]))
+    try:
+        kept = json.loads(DURATIONS.read_text())["seconds"]
+    except (OSError, ValueError, KeyError):
+        kept = {}
+    rows = dict(sorted(((k, round(v, 1)) for k, v in (kept | per).items()), key=lambda kv: -kv[1]))
     DURATIONS.write_text(json.dumps({"recorded": r["date"], "machine": r["machine"], "seconds": rows}, indent=1) + "\n")
     print(f"wrote {DURATIONS.relative_to(ROOT)} ({len(rows)} scopes)")
 

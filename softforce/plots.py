@@ -59,7 +59,7 @@ def _figure(nrows: int, ncols: int, size_in):
 def fixed_layout(fig, *, left_in: float = 0.95, right_in: float = 0.15, top_in: float = 0.55, bottom_in: float = 0.5,
                  hspace_in: float = 0.35, wspace_in: float = 0.8) -> None:
     """Margins and gaps of a grid of axes, in inches: what ``fig.tight_layout()`` finds for the tracking grids,
-    without its measuring pass (a third of the time to draw a 5 x 2 grid).
+    without its measuring pass (about a quarter of the time to draw a 5 x 2 grid: benchmarks/bench_plots.py).
 
     Args:
       fig: a figure whose axes form one grid (``fig.subplots``).

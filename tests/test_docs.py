@@ -235,13 +235,21 @@ def run_block(block: Block, cwd: Path, *, small: bool = True) -> str:
         return _run_block(block, Path(cwd), small)
 
 
-def _run_block(block: Block, cwd: Path, small: bool) -> str:
+def _small(block: Block, small: bool) -> tuple[str, list[str]]:
+    """The block's code and the arguments for its ``softforce`` commands: as written, or (small) with its
+    ``replace`` and ``args`` directives."""
     code = block.code
-    if small:
-        for arg in block.get("replace"):
-            old, new = shlex.split(arg)
-            assert old in code, f"{block.where()}: `replace` finds no {old!r} in the block"
-            code = code.replace(old, new)
+    if not small:
+        return code, []
+    for arg in block.get("replace"):
+        old, new = shlex.split(arg)
+        assert old in code, f"{block.where()}: `replace` finds no {old!r} in the block"
+        code = code.replace(old, new)
+    return code, [a for arg in block.get("args") for a in shlex.split(arg)]
+
+
+def _run_block(block: Block, cwd: Path, small: bool) -> str:
+    code, args = _small(block, small)
     if block.lang in ("toml", "yaml", "json"):
         names = block.get("file") or re.findall(r"^#\s*(\S+\.(?:toml|ya?ml|json))\s*$", code.splitlines()[0])
         assert names, f"{block.where()}: a {block.lang} block needs `<!-- test: file NAME -->` or a first-line '# NAME' comment"
@@ -256,7 +264,6 @@ def _run_block(block: Block, cwd: Path, small: bool) -> str:
         plt.close("all")
         return out.getvalue()
     if block.lang in ("bash", "sh", "shell"):
-        args = [a for arg in block.get("args") for a in shlex.split(arg)] if small else []
         try:
             commands = [_with_args(part, args) for line in logical_lines(code) for part in (p.strip() for p in line.split(" && "))
                         if not check_static(part, block.where())]
@@ -504,11 +511,8 @@ def test_slow_blocks_run_as_written(block, tmp_path, monkeypatch):
 
 def _softforce_commands(block: Block, small: bool) -> list[str]:
     """The ``softforce`` commands of a shell block, as written or (small) with its ``args`` and ``replace`` applied."""
-    code = block.code
-    for arg in block.get("replace") if small else ():
-        old, new = shlex.split(arg)
-        code = code.replace(old, new)
-    args = [a for arg in block.get("args") for a in shlex.split(arg)] if small else []
+    code, args = _small(block, small)
+
     def tokens(text):
         lexer = shlex.shlex(text, posix=True, punctuation_chars=";&|()<>")
         lexer.whitespace_split, lexer.commenters = True, "#"
