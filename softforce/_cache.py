@@ -30,6 +30,7 @@ Examples:
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import os
 import threading
@@ -234,9 +235,7 @@ class _Counter:
         self.hits = 0
         self.backend_s = 0.0
         self.saved_s = 0.0
-        self.closed_s = 0.0  # total length of merged spans that ended before `open_start`
-        self.open_start = None  # the span still being extended
-        self.open_end = None
+        self.spans = []  # disjoint [start, end] spans, sorted: the union of the compile spans so far
 
     def on_event(self, event, **_):
         if event == _CACHE_HIT:
@@ -255,21 +254,20 @@ class _Counter:
     def on_span(self, event, start, end, **_):
         if event not in _SPANS:
             return
-        with self.lock:  # spans arrive as they end, inner before outer: merge into the open span
-            if self.open_start is None:
-                self.open_start, self.open_end = start, end
-            elif start <= self.open_end:
-                self.open_start, self.open_end = min(self.open_start, start), max(self.open_end, end)
-            elif end <= self.open_start:  # wholly before the open span (out of order): disjoint
-                self.closed_s += end - start
-            else:
-                self.closed_s += self.open_end - self.open_start
-                self.open_start, self.open_end = start, end
+        with self.lock:  # spans arrive as they end, inner before outer, and from several threads at once
+            i = bisect.bisect_left(self.spans, [start, start])
+            if i and self.spans[i - 1][1] >= start:
+                i -= 1
+            j = i
+            while j < len(self.spans) and self.spans[j][0] <= end:
+                start, end = min(start, self.spans[j][0]), max(end, self.spans[j][1])
+                j += 1
+            self.spans[i:j] = [[start, end]]
 
     def snapshot(self) -> CompileStats:
         with self.lock:
-            open_s = 0.0 if self.open_start is None else self.open_end - self.open_start
-            return CompileStats(self.programs, self.hits, self.closed_s + open_s, self.backend_s, self.saved_s)
+            union_s = sum(end - start for start, end in self.spans)
+            return CompileStats(self.programs, self.hits, union_s, self.backend_s, self.saved_s)
 
 
 _COUNTER: _Counter | None = None

@@ -11,12 +11,13 @@ This module imports JAX only, not MJX: the jobs compile with it whichever plant 
 
 from __future__ import annotations
 
+import collections
 import os
-from concurrent.futures import ThreadPoolExecutor
+import threading
 
 import jax
 
-__all__ = ["BoundJit", "compile_together", "cpu_compiler_options", "fast_jit"]
+__all__ = ["BoundJit", "CompileAhead", "compile_together", "cpu_compiler_options", "fast_jit"]
 
 _CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_llvm_disable_expensive_passes": True}
 
@@ -73,6 +74,91 @@ class BoundJit:
         return self.fn.lower(*args, self.base)
 
 
+def _compile(call) -> None:
+    fn, args = call
+    try:
+        fn.lower(*args).compile()
+    except Exception:  # noqa: BLE001, S110 - the real call raises it again, where it belongs
+        pass
+
+
+class CompileAhead:
+    """Compile jitted calls in background threads while the caller goes on with other work.
+
+    XLA compiles a program on one core. A job whose later stages run programs that do not depend on
+    the earlier stages' results, only on their shapes, can compile them while the earlier stages run:
+    the cores that would idle while one stage runs compile the next stages' programs. Each program
+    lands in JAX's in-memory cache (and the persistent cache, where on), so the calls that follow
+    compile nothing and run the same programs: the results are the same bits. Pass arguments of the
+    shapes, dtypes and weak types the real calls will have (their values do not matter); a call whose
+    arguments differ compiles its own program where it runs, which costs time, not correctness. A call
+    that fails to compile here is left to fail where it runs, with its own message.
+
+    Use it as a context manager: leaving the block waits for the compiles (`wait`); an exception
+    leaving it stops the compiles not yet started and waits only for those under way (`cancel`).
+
+    Args:
+      calls: ``(fn, args)`` pairs: a `jax.jit` / `fast_jit` function or a `BoundJit`, and the positional
+        arguments (or `jax.ShapeDtypeStruct` objects) of the call to come, compiled in the order given.
+      max_workers: threads at most (default: the machine's CPU count); 0 compiles nothing ahead (the calls
+        compile where they run).
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> square = jax.jit(lambda x: x * x)
+      >>> with CompileAhead([(square, (jnp.ones(3),))]) as ahead:
+      ...     other = float(jnp.sum(jnp.arange(4.0)))  # work of the caller's, beside the compile
+      >>> ahead.compiled, float(square(jnp.full(3, 2.0))[0])  # compiled above: nothing is compiled here
+      (1, 4.0)
+    """
+
+    def __init__(self, calls, *, max_workers: int | None = None):
+        self._queue = collections.deque(calls)
+        self._stop = threading.Event()
+        self._done = 0
+        self._lock = threading.Lock()
+        workers = min(len(self._queue), (os.cpu_count() or 1) if max_workers is None else max(0, max_workers))
+        self._threads = [threading.Thread(target=self._work, name=f"softforce-compile-{i}", daemon=True)
+                         for i in range(workers)]
+        for t in self._threads:
+            t.start()
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            try:
+                call = self._queue.popleft()
+            except IndexError:
+                return
+            _compile(call)
+            with self._lock:
+                self._done += 1
+
+    @property
+    def compiled(self) -> int:
+        """Calls compiled (or tried) so far."""
+        with self._lock:
+            return self._done
+
+    def wait(self) -> None:
+        """Block until every call is compiled."""
+        for t in self._threads:
+            t.join()
+
+    def cancel(self) -> None:
+        """Start no further compile; block until the ones under way end (XLA cannot stop one midway)."""
+        self._stop.set()
+        self.wait()
+
+    def __enter__(self) -> "CompileAhead":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.wait()
+        else:
+            self.cancel()
+
+
 def compile_together(calls, *, max_workers: int | None = None) -> None:
     """Compile several jitted calls at once, each in a thread of its own, before they run.
 
@@ -80,7 +166,7 @@ def compile_together(calls, *, max_workers: int | None = None) -> None:
     them one after the other, on first call. Lowered and compiled here in parallel threads, they land in
     JAX's in-memory cache, so the calls that follow compile nothing (and run the same programs: the
     results are the same). A call that fails to compile here is left to fail where it runs, with its
-    own message.
+    own message. `CompileAhead` does the same in the background.
 
     Args:
       calls: ``(fn, args)`` pairs: a `jax.jit` / `fast_jit` function or a `BoundJit`, and the positional
@@ -95,16 +181,5 @@ def compile_together(calls, *, max_workers: int | None = None) -> None:
       1.0
     """
     calls = list(calls)
-    if len(calls) < 2:
-        return
-
-    def compile_one(call):
-        fn, args = call
-        try:
-            fn.lower(*args).compile()
-        except Exception:  # noqa: BLE001, S110 - the real call raises it again, where it belongs
-            pass
-
-    workers = max(1, min(len(calls), max_workers or os.cpu_count() or 1))
-    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="softforce-compile") as pool:
-        list(pool.map(compile_one, calls))
+    if len(calls) >= 2:
+        CompileAhead(calls, max_workers=max_workers).wait()

@@ -231,3 +231,40 @@ def test_compile_together_compiles_each_program_once_and_the_calls_nothing():
     assert (compile_stats() - before).programs == 0
     with pytest.raises(TypeError, match="dot_general requires contracting dimensions to have the same shape"):
         broken(jnp.ones((2, 3)))
+
+
+def test_compile_ahead_compiles_beside_the_caller_and_stops_on_an_error():
+    """`softforce.jit.CompileAhead` (reproduce's searches and evaluation, off the CPU): the programs compile in
+    the background and the calls after the block compile nothing; an exception in the block starts no further
+    compile; ``max_workers=0`` compiles nothing."""
+    import jax.numpy as jnp
+
+    from softforce.jit import CompileAhead
+
+    fns = [jax.jit(lambda x, i=i: jnp.sin(x) * (i + 1.0)) for i in range(4)]
+    calls = [(f, (jnp.ones(7),)) for f in fns]
+    before = compile_stats()
+    with CompileAhead(calls[:2]) as ahead:
+        jnp.cumsum(jnp.arange(3.0)).block_until_ready()  # the caller's own work meanwhile
+    assert ahead.compiled == 2 and (compile_stats() - before).programs >= 2
+    before = compile_stats()
+    assert [float(np.asarray(f(*a))[0]) for f, a in calls[:2]] == pytest.approx([np.sin(1.0), 2 * np.sin(1.0)])
+    assert (compile_stats() - before).programs == 0
+    with pytest.raises(RuntimeError, match="collect failed"):
+        with CompileAhead(calls[2:], max_workers=1) as ahead:
+            raise RuntimeError("collect failed")
+    assert ahead.compiled <= 1  # at most the one under way when the error came
+    assert CompileAhead(calls, max_workers=0).compiled == 0
+
+
+def test_compile_seconds_are_the_union_of_the_spans_of_every_thread():
+    """Compiles in several threads (`CompileAhead`, `compile_together`) overlap and end out of order: the
+    summary's compile seconds count each instant once, so they never exceed the wall time."""
+    from softforce._cache import _SPANS, _Counter
+
+    c, ev = _Counter(), next(iter(_SPANS))
+    for start, end in [(1.0, 3.0), (0.0, 2.0), (5.0, 6.0), (8.0, 9.0), (4.0, 7.0), (2.5, 4.5), (10.0, 10.5)]:
+        c.on_span(ev, start, end)
+    assert c.snapshot().seconds == pytest.approx(7.0 + 1.0 + 0.5)
+    c.on_span("/some/other/event", 20.0, 30.0)
+    assert c.snapshot().seconds == pytest.approx(8.5)

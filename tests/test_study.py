@@ -185,3 +185,35 @@ def test_another_cell_reuses_the_evaluation_programs_and_gets_its_own_answer():
     want = np.asarray(jnp.mean((baked.force_n - baked.force_ref_n) ** 2, axis=-1))
     np.testing.assert_allclose(got["ideal"], want, rtol=1e-3)
     assert not np.allclose(got["ideal"], got["study"], rtol=0.1)  # the cells differ, and so do the numbers
+
+
+def test_the_compiled_ahead_calls_are_the_calls_reproduce_makes(tiny_study, tmp_path):
+    """Off the CPU, reproduce compiles its searches and its evaluation while collect and train run, on
+    placeholders of the shapes to come (`_ahead_calls`: an untrained network, stand-in gains). They must be
+    the very programs the stages then call: the same functions, and arguments of the same structure,
+    shapes, dtypes and weak types as a finished run's."""
+    from softforce.jobs import reproduce as rp
+    from softforce.jobs.runner import Stages
+    from softforce.jobs.study import load_feedforward
+    from softforce.training import TrainConfig
+
+    cfg = rp.SCALES["tiny"]
+    cell = load_cell(cfg.cell)
+    plant = rp._plant("axis")
+    tune_keys, eval_keys = jax.random.split(jax.random.key(1), cfg.tune_seeds), jax.random.split(jax.random.key(2), cfg.eval_seeds)
+    tcfg = TrainConfig(epochs=cfg.epochs, seed=cfg.seed)
+    ahead = rp._ahead_calls(cfg, cell, tmp_path, Stages(tmp_path), plant, plant, tcfg, tune_keys, eval_keys)
+    done = Stages(tiny_study)
+    ff = load_feedforward(tiny_study / done.load("train")["model_dir"])
+    real = rp._tune_calls(cfg, cell, Stages(tmp_path), plant, ff, tune_keys)  # both searches, as in the tune stage
+    real += list(rp._evaluate_calls(cfg, cell, plant, done.load("tune"), done.load("tune_ac"), ff, eval_keys)[3].values())
+    assert len(ahead) == len(real) == 5
+
+    def avals(args):
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        return treedef, [(np.shape(x), jnp.result_type(x), getattr(x, "weak_type", False)) for x in leaves]
+
+    for (fn_a, args_a), (fn_r, args_r) in zip(ahead, real):
+        assert fn_a.fn is fn_r.fn
+        assert avals(args_a) == avals(args_r)
+    assert rp._ahead_calls(cfg, cell, tiny_study, done, plant, plant, tcfg, tune_keys, eval_keys) == []  # all done

@@ -39,8 +39,9 @@ from .._io import (
 from ..cells import DEFAULT_CELL, load_cell
 from ..config import add_config_arguments, check_fields, from_args, to_dict
 from ..errors import UsageError, check_range
-from ..jit import compile_together
+from ..jit import CompileAhead, compile_together
 from ..plants import make_plant
+from ..timing import CONTROL_RATE_HZ
 from .evaluate import (
     ac_candidate_arrays,
     ac_cases_fn,
@@ -198,45 +199,47 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
         stages.save("timings", timings)
         log(f"[{name}] finished in {timings[name]:.1f} s")
 
-    # 1. collect
-    if stage("collect"):
-        from .collect import CollectConfig, collect, plot_collected, write_collected
+    tune_plant, eval_plant = _plant(cfg.tune_plant), _plant(cfg.eval_plant)
+    k_tune, k_eval = jax.random.split(jax.random.key(cfg.seed))
+    tune_keys, eval_keys = jax.random.split(k_tune, cfg.tune_seeds), jax.random.split(k_eval, cfg.eval_seeds)
+    from ..training import TrainConfig
 
-        ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant, cell=cfg.cell)
-        logs = collect(ccfg, progress=progress)
-        path = write_collected(out / "data", logs, ccfg)
-        plot_collected(out / "data", logs, path)  # data/tracking.png, data/hysteresis.png
-        finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
-                           "contact_lost_fraction": float(logs["contact_lost"].mean())})
-    data_path = out / stages.load("collect")["path"]
+    tcfg = TrainConfig(epochs=cfg.epochs, seed=cfg.seed)
 
-    # 2. train
-    if stage("train"):
-        from ..training import TrainConfig
-        from .train import run_train
+    # The searches' and the evaluation's programs depend on the shapes of collect's and train's results, not on
+    # their values: off the CPU they compile while those stages run. On a CPU, XLA runs collect and train on
+    # every core, and a compile beside them slowed them 2-3x (docs/performance.md): nothing compiles ahead.
+    ahead = [] if jax.default_backend() == "cpu" else _ahead_calls(
+        cfg, cell, out, Stages(out, log=lambda _: None), tune_plant, eval_plant, tcfg, tune_keys, eval_keys)
+    with CompileAhead(ahead):
+        # 1. collect
+        if stage("collect"):
+            from .collect import CollectConfig, collect, plot_collected, write_collected
 
-        summary = run_train([data_path], out / "train", TrainConfig(epochs=cfg.epochs, seed=cfg.seed), progress=progress,
-                            keep_worse=True)  # the study's model, whatever its quality: results.json reports it
-        m = summary["metrics"]
-        finish("train", {"test_mae": float(m["test_mae_mps"]), "test_max_abs_error": float(m["test_max_abs_error_mps"]),
-                         "model_dir": str(Path(summary["model_dir"]).resolve().relative_to(out.resolve()))})
+            ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant, cell=cfg.cell)
+            logs = collect(ccfg, progress=progress)
+            path = write_collected(out / "data", logs, ccfg)
+            plot_collected(out / "data", logs, path)  # data/tracking.png, data/hysteresis.png
+            finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
+                               "contact_lost_fraction": float(logs["contact_lost"].mean())})
+        data_path = out / stages.load("collect")["path"]
+
+        # 2. train
+        if stage("train"):
+            from .train import run_train
+
+            summary = run_train([data_path], out / "train", tcfg, progress=progress,
+                                keep_worse=True)  # the study's model, whatever its quality: results.json reports it
+            m = summary["metrics"]
+            finish("train", {"test_mae": float(m["test_mae_mps"]), "test_max_abs_error": float(m["test_max_abs_error_mps"]),
+                             "model_dir": str(Path(summary["model_dir"]).resolve().relative_to(out.resolve()))})
     model_info = stages.load("train")
     ff = load_feedforward(out / model_info["model_dir"])
-
-    tune_plant = _plant(cfg.tune_plant)
-    key = jax.random.key(cfg.seed)
-    k_tune, k_eval = jax.random.split(key)
-    tune_keys = jax.random.split(k_tune, cfg.tune_seeds)
 
     # 3. tune the fixed-gain controllers: one batched call per controller, shape and search range
     if stage("tune"):
         search = fixed_cases_fn(tune_plant, cell, False, True)
-        first = FIXED_GAIN[0], SHAPES[0]
-        ahead = [(search, _search_args(*first, gain_candidates(first[0], cfg.n_candidates, KP_RANGE, KI_RANGE), ff, tune_keys))]
-        if not stages.done("tune_ac"):  # the actor-critic's search compiles beside the fixed-gain one
-            ahead.append((ac_cases_fn(tune_plant, cell, cfg.ac_train_trials, False, True),
-                          _ac_search_args(SHAPES[0], ac_candidates(cfg.n_candidates, cfg.seed), tune_keys)))
-        compile_together(ahead)
+        compile_together(_tune_calls(cfg, cell, stages, tune_plant, ff, tune_keys))  # with the actor-critic's search
         best = {}
         jobs = [(n, sh) for n in FIXED_GAIN for sh in SHAPES]
         for name, shape in (tqdm(jobs, desc="tune", unit="search") if progress else jobs):
@@ -258,32 +261,13 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     ac_best = stages.load("tune_ac")
 
     # 5. evaluate on held-out seeds, old and new references, gains unchanged
-    eval_keys = jax.random.split(k_eval, cfg.eval_seeds)
-    eval_plant = _plant(cfg.eval_plant)
     traces_path = out / "stages" / "traces.npz"
     if stage("evaluate", arrays="traces"):
         res, arrays = {}, {}
-        fixed = [(n, sh, w) for n in FIXED_GAIN for sh in SHAPES for w in WHICH]
-        jobs = [(n, [gains[f"{n}/{sh}"]["kp_mps_per_n"]], [gains[f"{n}/{sh}"]["ki_mps_per_ns"]], _reference(sh, w))
-                for n, sh, w in fixed]
-        # The AC row is the literal Algorithm 1 (faithful); the searched hyperparameters are a variant.
-        settings = {"faithful": AC_FAITHFUL, "searched": ac_best}
-        ac = [(v, sh, w) for v in settings for sh in SHAPES for w in WHICH]
+        fixed, ac, settings, programs = _evaluate_calls(cfg, cell, eval_plant, gains, ac_best, ff, eval_keys)
         if progress:
             log(f"[evaluate] {len(fixed)} fixed-gain and {len(ac)} actor-critic cases x {cfg.eval_seeds} seeds on {cfg.eval_plant}")
-        c_ac = jax.tree_util.tree_map(
-            lambda *a: jnp.concatenate(a),
-            *[ac_candidate_arrays(sh, {k: np.asarray([x]) for k, x in settings[v][sh].items() if k in AC_RANGES}) for v, sh, _ in ac])
-        pi = gains["PI/sinusoid"]
-        programs = {  # three independent programs: compiled at once, then run
-            "fixed": (fixed_cases_fn(eval_plant, cell, True), (*fixed_case_arrays(jobs), ff, eval_keys)),
-            "ac": (ac_cases_fn(eval_plant, cell, cfg.ac_train_trials, True),
-                   (c_ac, stack_refs([_reference(sh, "old") for _, sh, _ in ac]), stack_refs([_reference(sh, w) for _, sh, w in ac]),
-                    eval_keys)),
-            "check": (protocol_check_fn(eval_plant, cell, cfg.protocol_trials),
-                      (jnp.asarray(pi["kp_mps_per_n"]), jnp.asarray(pi["ki_mps_per_ns"]), _reference("sinusoid", "old"), eval_keys)),
-        }
-        compile_together(programs.values())
+        compile_together(programs.values())  # compiled ahead, unless the earlier stages were done before this run
         run = {name: fn(*args) for name, (fn, args) in programs.items()}
         (f_scores, f_trace), (a_scores, a_trace, a_curve) = run["fixed"], run["ac"]
         cases = [(case, f_scores, f_trace, i) for i, case in enumerate(fixed)] + [(case, a_scores, a_trace, i) for i, case in enumerate(ac)]
@@ -357,6 +341,71 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     log(summary_text(results))
     log(f"total {time.time() - t_start:.1f} s this run; outputs in {out}/ (results.json, tables.md, *.png, controllers/)")
     return results
+
+
+def _evaluate_calls(cfg, cell, plant, gains, ac_best, ff, keys):
+    """The evaluation's cases and its three programs with their arguments: ``(fixed, ac, settings, programs)``.
+
+    `gains` and `ac_best` are the tune stages' results; placeholders of the same structure give the
+    same programs (`_ahead_calls`).
+    """
+    fixed = [(n, sh, w) for n in FIXED_GAIN for sh in SHAPES for w in WHICH]
+    jobs = [(n, [gains[f"{n}/{sh}"]["kp_mps_per_n"]], [gains[f"{n}/{sh}"]["ki_mps_per_ns"]], _reference(sh, w))
+            for n, sh, w in fixed]
+    # The AC row is the literal Algorithm 1 (faithful); the searched hyperparameters are a variant.
+    settings = {"faithful": AC_FAITHFUL, "searched": ac_best}
+    ac = [(v, sh, w) for v in settings for sh in SHAPES for w in WHICH]
+    c_ac = jax.tree_util.tree_map(
+        lambda *a: jnp.concatenate(a),
+        *[ac_candidate_arrays(sh, {k: np.asarray([x]) for k, x in settings[v][sh].items() if k in AC_RANGES}) for v, sh, _ in ac])
+    pi = gains["PI/sinusoid"]
+    programs = {  # three independent programs: compiled at once, then run
+        "fixed": (fixed_cases_fn(plant, cell, True), (*fixed_case_arrays(jobs), ff, keys)),
+        "ac": (ac_cases_fn(plant, cell, cfg.ac_train_trials, True),
+               (c_ac, stack_refs([_reference(sh, "old") for _, sh, _ in ac]), stack_refs([_reference(sh, w) for _, sh, w in ac]),
+                keys)),
+        "check": (protocol_check_fn(plant, cell, cfg.protocol_trials),
+                  (jnp.asarray(pi["kp_mps_per_n"]), jnp.asarray(pi["ki_mps_per_ns"]), _reference("sinusoid", "old"), keys)),
+    }
+    return fixed, ac, settings, programs
+
+
+def _tune_calls(cfg, cell, stages, plant, ff, keys) -> list:
+    """The first calls of the fixed-gain and the actor-critic searches whose stages are not done yet."""
+    calls = []
+    if not stages.done("tune"):
+        first = FIXED_GAIN[0], SHAPES[0]
+        calls.append((fixed_cases_fn(plant, cell, False, True),
+                      _search_args(*first, gain_candidates(first[0], cfg.n_candidates, KP_RANGE, KI_RANGE), ff, keys)))
+    if not stages.done("tune_ac"):
+        calls.append((ac_cases_fn(plant, cell, cfg.ac_train_trials, False, True),
+                      _ac_search_args(SHAPES[0], ac_candidates(cfg.n_candidates, cfg.seed), keys)))
+    return calls
+
+
+def _ahead_calls(cfg, cell, out, stages, tune_plant, eval_plant, tcfg, tune_keys, eval_keys) -> list:
+    """The calls of the stages not yet done that can compile before collect and train finish (`CompileAhead`).
+
+    `stages` is quiet: the stages themselves report a damaged file. Where a stage's input is not there yet, a placeholder of its structure stands in: an untrained
+    network of `tcfg`'s widths with its filter, and gains and actor-critic settings of the tune stages'
+    structure (tests/test_study.py checks that they give the real calls' programs).
+    """
+    if stages.done("train"):
+        ff = load_feedforward(out / stages.load("train")["model_dir"])
+    else:
+        from .. import signal
+        from ..model import NeuralParams
+
+        ff = {"neural": NeuralParams.template(tcfg.hidden),
+              "filter": signal.butterworth_coeffs(tcfg.cutoff_hz, CONTROL_RATE_HZ, tcfg.filter_order)}
+    calls = _tune_calls(cfg, cell, stages, tune_plant, ff, tune_keys)
+    if not stages.done("evaluate", arrays="traces"):
+        gains = stages.load("tune") if stages.done("tune") else {
+            f"{n}/{sh}": {"kp_mps_per_n": 1.0, "ki_mps_per_ns": 1.0} for n in FIXED_GAIN for sh in SHAPES}
+        ac_best = stages.load("tune_ac") if stages.done("tune_ac") else {
+            sh: {k: float(v) for k, v in AC_FAITHFUL[sh].items()} for sh in SHAPES}
+        calls += list(_evaluate_calls(cfg, cell, eval_plant, gains, ac_best, ff, eval_keys)[3].values())
+    return calls
 
 
 MAX_WIDENINGS = 2
