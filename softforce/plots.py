@@ -22,7 +22,7 @@ import numpy as np
 
 from ._io import atomic_savefig
 
-__all__ = ["Loop", "fixed_layout", "force_tracking", "hysteresis", "position_tracking"]
+__all__ = ["Loop", "fixed_layout", "force_tracking", "hysteresis", "new_figure", "position_tracking", "save_figure"]
 
 DEPTH_LABEL = "depth below the undeformed sponge top (mm)"
 FORCE_LABEL = "force (N, zeroed at trial start)"
@@ -47,13 +47,62 @@ class Loop:
     color: str | None = None
 
 
-def _figure(nrows: int, ncols: int, size_in):
+def new_figure(nrows: int = 1, ncols: int = 1, *, figsize, layout: str | None = None, **subplots_kw):
+    """A figure on a canvas of its own and its axes, as ``plt.subplots`` gives them, without pyplot.
+
+    No pyplot state is touched and the process's matplotlib backend is left as it is (an interactive
+    session keeps its own); the figure is freed with its last reference. Every softforce PNG is drawn
+    on one of these and written by `save_figure`.
+
+    Args:
+      nrows: rows of axes.
+      ncols: columns of axes.
+      figsize: (width, height) in inches.
+      layout: a matplotlib layout engine (``"constrained"``) or None (laid out by `save_figure`).
+      **subplots_kw: ``Figure.subplots`` options (``sharex``, ``squeeze``, ...).
+
+    Returns:
+      ``(fig, axes)``.
+
+    Examples:
+      >>> fig, axes = new_figure(2, 3, figsize=(9, 5), squeeze=False)
+      >>> axes.shape, type(fig.canvas).__name__
+      ((2, 3), 'FigureCanvasAgg')
+    """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=size_in)
+    fig = Figure(figsize=figsize, layout=layout)
     FigureCanvasAgg(fig)
-    return fig, fig.subplots(nrows, ncols, squeeze=False)
+    return fig, fig.subplots(nrows, ncols, **subplots_kw)
+
+
+def save_figure(fig, path, *, dpi: int = 90, margins_in: dict | None = None, rect=None) -> None:
+    """Lay `fig` out and write it to `path` atomically (`softforce._io.atomic_savefig`).
+
+    Args:
+      fig: a figure from `new_figure`.
+      path: the PNG to write.
+      dpi: resolution (dots per inch).
+      margins_in: `fixed_layout`'s margins (in) for a grid of axes: no measuring pass. Without them, a
+        figure with a layout engine keeps it, and any other gets ``fig.tight_layout(rect=rect)``.
+      rect: the part of the figure (0..1 figure coordinates) ``tight_layout`` fits the axes into.
+
+    Examples:
+      >>> import pathlib, tempfile
+      >>> fig, ax = new_figure(figsize=(4, 3))
+      >>> _ = ax.plot([0, 1], [0, 2])
+      >>> path = pathlib.Path(tempfile.mkdtemp()) / "line.png"
+      >>> save_figure(fig, path)
+      >>> path.read_bytes()[1:4]
+      b'PNG'
+    """
+    if margins_in is not None:
+        fixed_layout(fig, **margins_in)
+    elif fig.get_layout_engine() is None:
+        fig.tight_layout(rect=rect)
+    with atomic_savefig(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
 
 
 def fixed_layout(fig, *, left_in: float = 0.95, right_in: float = 0.15, top_in: float = 0.55, bottom_in: float = 0.5,
@@ -71,7 +120,7 @@ def fixed_layout(fig, *, left_in: float = 0.95, right_in: float = 0.15, top_in: 
       wspace_in: gap between columns (in), room for the right column's y label.
 
     Examples:
-      >>> fig, axes = _figure(3, 2, (11, 7.2))
+      >>> fig, axes = new_figure(3, 2, figsize=(11, 7.2))
       >>> fixed_layout(fig)
       >>> round(float(fig.subplotpars.left), 4), round(float(fig.subplotpars.top), 4)
       (0.0864, 0.9236)
@@ -82,16 +131,6 @@ def fixed_layout(fig, *, left_in: float = 0.95, right_in: float = 0.15, top_in: 
     axes_w = (w - left_in - right_in - (ncols - 1) * wspace_in) / ncols
     fig.subplots_adjust(left=left_in / w, right=1 - right_in / w, top=1 - top_in / h, bottom=bottom_in / h,
                         hspace=hspace_in / axes_h, wspace=wspace_in / axes_w)
-
-
-def _save(fig, path, dpi: int = 90, *, grid: dict | None = None) -> None:
-    """Write `fig` to `path`: laid out by `fixed_layout` with `grid`'s margins, else by ``tight_layout``."""
-    if grid is None:
-        fig.tight_layout()
-    else:
-        fixed_layout(fig, **grid)
-    with atomic_savefig(path) as tmp:
-        fig.savefig(tmp, dpi=dpi)
 
 
 def hysteresis(path, loops, *, title: str = "", xlabel: str = DEPTH_LABEL, ylabel: str = FORCE_LABEL) -> None:
@@ -107,7 +146,7 @@ def hysteresis(path, loops, *, title: str = "", xlabel: str = DEPTH_LABEL, ylabe
       xlabel: x-axis label, with its unit.
       ylabel: y-axis label, with its unit.
     """
-    fig, ax = _figure(1, 1, (6.4, 4.8))
+    fig, ax = new_figure(1, 1, figsize=(6.4, 4.8), squeeze=False)
     ax = ax[0, 0]
     for i, lp in enumerate(loops):
         color = lp.color or f"C{i % 10}"
@@ -121,7 +160,7 @@ def hysteresis(path, loops, *, title: str = "", xlabel: str = DEPTH_LABEL, ylabe
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")
     ax.set_title((title + "\n" if title else "") + "hysteresis loops (dot: trial start)", fontsize=9)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def position_tracking(path, t_s, rows, *, title: str = "") -> None:
@@ -133,7 +172,7 @@ def position_tracking(path, t_s, rows, *, title: str = "") -> None:
       rows: ``(label, z_ref_m, z_m, force_n)`` per trial, each array shape (T,).
       title: figure title.
     """
-    fig, axes = _figure(len(rows), 2, (11, 2.2 * len(rows) + 0.6))
+    fig, axes = new_figure(len(rows), 2, figsize=(11, 2.2 * len(rows) + 0.6), squeeze=False)
     for i, (label, z_ref, z, f) in enumerate(rows):
         a, b = axes[i, 0], axes[i, 1]
         a.plot(t_s, np.asarray(z_ref) * 1e3, "k--", lw=1.0, label="reference")
@@ -146,7 +185,7 @@ def position_tracking(path, t_s, rows, *, title: str = "") -> None:
         ax.set_xlabel("time (s)")
     if title:
         fig.suptitle(title, fontsize=10)
-    _save(fig, path, grid={"top_in": 0.45 if title else 0.15})
+    save_figure(fig, path, margins_in={"top_in": 0.45 if title else 0.15})
 
 
 def force_tracking(path, t_s, rows, *, title: str = "") -> None:
@@ -158,7 +197,7 @@ def force_tracking(path, t_s, rows, *, title: str = "") -> None:
       rows: ``(label, force_ref_n, force_n)`` per row, each array shape (T,) (N).
       title: figure title.
     """
-    fig, axes = _figure(len(rows), 2, (11, 2.2 * len(rows) + 0.6))
+    fig, axes = new_figure(len(rows), 2, figsize=(11, 2.2 * len(rows) + 0.6), squeeze=False)
     for i, (label, ref, f) in enumerate(rows):
         ref, f = np.asarray(ref), np.asarray(f)
         a, b = axes[i, 0], axes[i, 1]
@@ -174,4 +213,4 @@ def force_tracking(path, t_s, rows, *, title: str = "") -> None:
         ax.set_xlabel("time (s)")
     if title:
         fig.suptitle(title, fontsize=10)
-    _save(fig, path, grid={"top_in": 0.65 if title else 0.35, "hspace_in": 0.55})  # each row has titles
+    save_figure(fig, path, margins_in={"top_in": 0.65 if title else 0.35, "hspace_in": 0.55})  # each row has titles

@@ -38,3 +38,30 @@ def test_collect_writes_tracking_and_hysteresis(tmp_path):
     for name in ("tracking.png", "hysteresis.png"):
         img = _png(tmp_path / name)
         assert img.shape[0] > 300 and img.std() > 10, name  # drawn, not blank
+
+
+def test_every_png_is_drawn_without_pyplot_and_leaves_the_users_backend(tmp_path):
+    """softforce draws on `plots.new_figure` and writes with `plots.save_figure`: a user's interactive session
+    keeps its matplotlib backend after a softforce command runs in it, and no module of the library calls
+    pyplot (which holds figures until closed) or switches the backend."""
+    import pathlib
+    import re
+
+    import matplotlib
+
+    import softforce
+    from softforce import plots
+
+    before = matplotlib.get_backend()
+    fig, axes = plots.new_figure(2, 2, figsize=(6, 4), sharex=True)
+    axes[1, 0].plot([0.0, 1.0], [1.0, 0.0])
+    plots.save_figure(fig, tmp_path / "a.png", margins_in={"top_in": 0.2})
+    fig, ax = plots.new_figure(figsize=(4, 3), layout="constrained")
+    plots.save_figure(fig, tmp_path / "b.png", dpi=110)
+    assert matplotlib.get_backend() == before
+    assert (tmp_path / "a.png").read_bytes()[:4] == b"\x89PNG" and (tmp_path / "b.png").stat().st_size > 0
+    root = pathlib.Path(softforce.__file__).parent
+    offenders = [str(p.relative_to(root)) for p in root.rglob("*.py")
+                 if re.search(r"^\s*(import matplotlib\.pyplot|from matplotlib import pyplot|matplotlib\.use\()",
+                              p.read_text(encoding="utf-8"), re.M)]
+    assert offenders == []

@@ -32,11 +32,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import trajectories as tr
-from .._io import OutputLock, atomic_savefig, atomic_write_json, atomic_write_text, write_manifest
+from .._io import OutputLock, atomic_write_json, atomic_write_text, write_manifest
 from ..config import add_config_arguments, check_fields, from_args, to_dict
 from ..control import ActorCriticController
 from ..errors import UsageError, check_range
 from ..plants import make_plant
+from ..plots import new_figure, save_figure
 from .evaluate import ac_candidate_arrays, ac_cases_fn, cost, fixed_case_arrays, fixed_cases_fn, host_scores, stack_refs
 from .findings import ALPHA, COMPETITIVE_RATIO, p_less
 from .runner import Stages, check_run_folder
@@ -256,12 +257,7 @@ def variants_markdown(doc) -> str:
 
 
 def _plot_curves(path, doc) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = new_figure(figsize=(8, 4))
     for name, v in doc["ac_variants"].items():
         ax.plot(np.arange(1, len(v["learning_curve_mse"]) + 1), v["learning_curve_mse"], marker="o", label=name)
     ax.axhline(doc["references"]["PI+FF/sinusoid"]["mse"], color="k", ls="--", label="PI+FF (tuned)")
@@ -270,10 +266,7 @@ def _plot_curves(path, doc) -> None:
     ax.set_ylabel("old-sinusoid MSE (N^2)")
     ax.set_title(f"Actor-critic learning curves, {doc['cell']['name']} cell")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    with atomic_savefig(path) as tmp:
-        fig.savefig(tmp, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def add_arguments(p) -> None:

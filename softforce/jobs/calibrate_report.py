@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 from .. import plots
-from .._io import atomic_savefig
 from ..cells import FIELDS, Cell
 from ..config import to_dict
 from .calibrate_sim import THETA_UNITS, theta_of
@@ -267,27 +266,12 @@ def summary(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _figure(nrows, ncols, size_in):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size_in)
-    FigureCanvasAgg(fig)
-    return fig, fig.subplots(nrows, ncols, squeeze=False)
-
-
-def _save(fig, path):
-    fig.tight_layout()
-    with atomic_savefig(path) as tmp:
-        fig.savefig(tmp, dpi=90)
-
-
 def plot_all(out: Path, cal) -> None:
     """Write ``heldout.png``, ``hysteresis.png`` and ``latency.png`` of a `calibrate.Calibration` into `out`."""
     out = Path(out)
     h, rep = cal.heldout, cal.report
     k = 0 if h is None else min(len(h["trials"]), 3)
-    fig, ax = _figure(max(2 * k, 1), 1, (10, 2.2 * max(2 * k, 1)))
+    fig, ax = plots.new_figure(max(2 * k, 1), 1, figsize=(10, 2.2 * max(2 * k, 1)), squeeze=False)
     if h is None:
         ax[0, 0].text(0.5, 0.5, "no held-out trial (the log has one trial)", ha="center", va="center")
     for i in range(k):
@@ -308,7 +292,7 @@ def plot_all(out: Path, cal) -> None:
     if "force_rmse_n" in c:
         fig.suptitle(f"held-out replay of the commands: force RMSE {c['force_rmse_n']:.3g} N (noise alone "
                      f"{c['noise_floor_force_rmse_n']:.3g} N), position RMSE {1e3 * c['position_rmse_m']:.3g} mm", fontsize=9)
-    _save(fig, out / "heldout.png")
+    plots.save_figure(fig, out / "heldout.png")
     d0_mm = 1e3 * cal.cell.preload_depth_m
     loops = []
     for i in range(k):
@@ -321,7 +305,7 @@ def plot_all(out: Path, cal) -> None:
     if not loops:
         loops = [plots.Loop("no held-out trial", np.array([d0_mm]), np.array([0.0]))]
     plots.hysteresis(out / "hysteresis.png", loops, title=f"held-out trials (depth = preload {d0_mm:.2f} mm + z)")
-    fig, ax = _figure(1, 1, (5, 3.2))
+    fig, ax = plots.new_figure(1, 1, figsize=(5, 3.2), squeeze=False)
     delta = rep["parameters"]["latency_steps"].get("delta_chi2")
     if delta:
         xs = [int(x) for x in delta]
@@ -333,4 +317,4 @@ def plot_all(out: Path, cal) -> None:
         ax[0, 0].text(0.5, 0.5, "latency not fitted", ha="center", va="center")
     ax[0, 0].set_xlabel("command latency (control periods of 8 ms)")
     ax[0, 0].set_ylabel("chi-square above the best")
-    _save(fig, out / "latency.png")
+    plots.save_figure(fig, out / "latency.png")

@@ -66,9 +66,10 @@ from typing import Literal
 import jax.numpy as jnp
 import numpy as np
 
-from .._io import OutputLock, atomic_savefig, atomic_write_json, write_manifest
+from .._io import OutputLock, atomic_write_json, write_manifest
 from ..config import add_config_arguments, check_fields, from_args, to_dict
 from ..errors import UsageError, check_range
+from ..plots import new_figure, save_figure
 from ..timing import CONTROL_RATE_HZ
 from .identify_fit import (
     DEFAULT_PRELOAD_DEPTH_M,
@@ -282,15 +283,11 @@ def _sidecar_errors(log, cfg: IdentifyConfig, params: dict):
 
 
 def _plot(path: Path, log, cfg: IdentifyConfig, res: IdentifyResult) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     z, fz, fit, hold = trial_arrays(log, cfg)
     pred = np.asarray(predict_force(res.law, jnp.asarray(z), res.params["preload_depth_m"], 1.0 / log.sample_rate_hz))
     J = min(len(z), 4)
-    fig, axes = plt.subplots(J, 1, figsize=(11, 2.4 * J), squeeze=False)
+    fig, axes = new_figure(J, 1, figsize=(11, 2.4 * J), squeeze=False)
     for j in range(J):
         n = int((fit[j] | hold[j]).sum())
         t = np.arange(n) / log.sample_rate_hz
@@ -304,10 +301,7 @@ def _plot(path: Path, log, cfg: IdentifyConfig, res: IdentifyResult) -> None:
         ax.legend(loc="upper right", fontsize=7)
     axes[-1, 0].set_xlabel("time (s)")
     fig.suptitle(f"{cfg.law} fit: RMSE {res.rmse_fit_n:.3g} N fitted, {res.rmse_holdout_n:.3g} N held out", fontsize=10)
-    fig.tight_layout()
-    with atomic_savefig(path) as tmp:
-        fig.savefig(tmp, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path)
     from .. import plots
 
     d0_mm = 1e3 * float(res.params["preload_depth_m"])

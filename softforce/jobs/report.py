@@ -12,8 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import trajectories as tr
-from .._io import atomic_savefig
-from ..plots import fixed_layout
+from ..plots import new_figure, save_figure
 from .findings import ALPHA, FINDINGS
 from .study import CONTROLLERS, SHAPES, STUDY_FIGURES
 
@@ -113,14 +112,10 @@ def summary_text(r) -> str:
 
 def write_plots(out: Path, r, traces) -> None:
     """``tracking_<shape>_<which>.png`` (seed 0 of every controller; protective stops and contact losses marked) and ``summary.png``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     for shape in SHAPES:
         for which in ("old", "new"):
-            fig, axes = plt.subplots(len(CONTROLLERS), 2, figsize=(12, 2.2 * len(CONTROLLERS)), sharex=True)
+            fig, axes = new_figure(len(CONTROLLERS), 2, figsize=(12, 2.2 * len(CONTROLLERS)), sharex=True)
             for i, c in enumerate(CONTROLLERS):
                 tag = f"{c}|{shape}|{which}"
                 f, ref = traces[f"{tag}|force"], traces[f"{tag}|ref"]
@@ -144,10 +139,8 @@ def write_plots(out: Path, r, traces) -> None:
             axes[-1, 0].set_xlabel("time (s)")
             axes[-1, 1].set_xlabel("time (s)")
             fig.suptitle(f"Force tracking, {shape}, {which} reference (seed 0, {r['plant']} plant, cell {r['cell']['name']})")
-            fixed_layout(fig, left_in=0.9, top_in=0.5, hspace_in=0.2, wspace_in=0.75)  # sharex: no tick labels between rows
-            with atomic_savefig(out / f"tracking_{shape}_{which}.png") as tmp:
-                fig.savefig(tmp, dpi=90)
-            plt.close(fig)
+            save_figure(fig, out / f"tracking_{shape}_{which}.png",  # sharex: no tick labels between rows
+                        margins_in=dict(left_in=0.9, top_in=0.5, hspace_in=0.2, wspace_in=0.75))
     summary_plot(r, out / "summary.png")
 
 
@@ -160,13 +153,9 @@ def summary_plot(r, path, title: str | None = None, others: dict | None = None) 
       title: figure title; default names the cell, the plant and the number of seeds.
       others: more results dicts to draw beside `r` (e.g. another cell), by label.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     runs = {r["cell"]["name"] if "cell" in r else "run": r} | (others or {})
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    fig, axes = new_figure(1, 2, figsize=(12, 4.2))
     x = np.arange(len(CONTROLLERS))
     bars = [(label, which) for label in runs for which in ("old", "new")]
     width = 0.8 / len(bars)
@@ -189,7 +178,4 @@ def summary_plot(r, path, title: str | None = None, others: dict | None = None) 
         ax.set_yscale("log")
         ax.legend(fontsize=7)
     fig.suptitle(title or f"softforce reproduction ({r['plant']} plant, {r['seeds']} seeds; grey: the study's figures)")
-    fig.tight_layout()
-    with atomic_savefig(path) as tmp:
-        fig.savefig(tmp, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_savefig
+from ..plots import new_figure, save_figure
 from .robustness_eval import CONTROLLERS, FACTOR_LABELS, FACTORS
 from .runner import status_text, write_csv
 from .study import parse_reference
@@ -186,10 +186,6 @@ def plots(out: Path, cfg, points, table, nominal: dict) -> None:
       table: per controller, its metrics.
       nominal: the nominal value of each factor (a dotted line).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     colors = dict(zip(CONTROLLERS, ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")))
     styles = {"AC-frozen": "--"}
@@ -197,8 +193,8 @@ def plots(out: Path, cfg, points, table, nominal: dict) -> None:
         shape, which = parse_reference(ref)
         m = primary_metric(shape)
         ylabel = "mean transition (samples)" if m == "transition_mean" else "force MSE (N$^2$)"
-        fig, axes = plt.subplots(2, len(FACTORS), figsize=(4.2 * len(FACTORS), 6.4), sharex="col",
-                                 gridspec_kw={"height_ratios": [3, 1]})
+        fig, axes = new_figure(2, len(FACTORS), figsize=(4.2 * len(FACTORS), 6.4), sharex="col",
+                               gridspec_kw={"height_ratios": [3, 1]})
         for fi, factor in enumerate(FACTORS):
             ax, axf = axes[0, fi], axes[1, fi]
             sel = (points["reference"] == r) & (points["factor"] == fi)
@@ -227,14 +223,11 @@ def plots(out: Path, cfg, points, table, nominal: dict) -> None:
         fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
         fig.suptitle(f"Robustness, {shape} {which} reference ({cfg.plant} plant, {cfg.n_seeds} seeds per point): "
                      f"median and quartile band; dotted: nominal cell", fontsize=10)
-        fig.tight_layout(rect=(0, 0.04, 1, 1))
-        with atomic_savefig(out / f"robustness_{shape}_{which}.png") as tmp:
-            fig.savefig(tmp, dpi=90)
-        plt.close(fig)
+        save_figure(fig, out / f"robustness_{shape}_{which}.png", rect=(0, 0.04, 1, 1))
     joint = points["factor"] == len(FACTORS)
     if not joint.any():
         return
-    fig, axes = plt.subplots(1, len(cfg.references), figsize=(4.4 * len(cfg.references), 3.8), squeeze=False)
+    fig, axes = new_figure(1, len(cfg.references), figsize=(4.4 * len(cfg.references), 3.8), squeeze=False)
     for r, ref in enumerate(cfg.references):
         shape = parse_reference(ref)[0]
         m = primary_metric(shape)
@@ -253,7 +246,4 @@ def plots(out: Path, cfg, points, table, nominal: dict) -> None:
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7, loc="lower right")
     fig.suptitle("ECDF over the joint random sample (stiffness, recovery, latency, noise drawn together)", fontsize=10)
-    fig.tight_layout()
-    with atomic_savefig(out / "distribution.png") as tmp:
-        fig.savefig(tmp, dpi=90)
-    plt.close(fig)
+    save_figure(fig, out / "distribution.png")

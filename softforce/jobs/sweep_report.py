@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .._io import atomic_savefig
 from ..plants.base import STATUS_PROTECTIVE_STOP, describe_status
+from ..plots import new_figure, save_figure
 from .runner import status_text, write_csv
 from .study import parse_reference
 from .sweep_eval import METRICS, gain_settings
@@ -104,16 +104,12 @@ def health_lines(table, most: int = 5) -> list[str]:
 
 def heatmaps(out: Path, cfg, points, table) -> None:
     """``heatmap_<shape>_<which>.png`` per reference: mean MSE over the gains (PI: kp x ki; P: against kp)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
 
     for r, name in enumerate(cfg.references):
         kp, ki, mse, failed = gain_stats(cfg, points, table, r)
         val = np.where(failed == 0, mse, np.nan)
-        fig, ax = plt.subplots(figsize=(6.4, 5.0))
+        fig, ax = new_figure(figsize=(6.4, 5.0))
         finite = val[np.isfinite(val) & (val > 0)]
         norm = LogNorm(finite.min(), finite.max()) if finite.size and finite.min() < finite.max() else None
         if cfg.controller == "P":
@@ -147,7 +143,4 @@ def heatmaps(out: Path, cfg, points, table) -> None:
             ax.legend(loc="upper left", fontsize=7)
         n_avg = len(cfg.stiffness_scales) * len(cfg.recovery_scales) * cfg.n_seeds
         ax.set_title(f"{cfg.controller}, {name} reference: MSE, mean of {n_avg} sponge x seed rollouts", fontsize=9)
-        fig.tight_layout()
-        with atomic_savefig(out / f"heatmap_{name.replace('/', '_')}.png") as tmp:
-            fig.savefig(tmp, dpi=90)
-        plt.close(fig)
+        save_figure(fig, out / f"heatmap_{name.replace('/', '_')}.png")

@@ -60,7 +60,7 @@ from ..dataset import Dataset, Scaler, make_dataset
 from ..errors import SoftforceError, UsageError
 from ..logs import LogConventions, read_log
 from ..model import SpongeModel, predict, save_model
-from ..plots import fixed_layout
+from ..plots import new_figure, save_figure
 from ..training import HISTORY_KEYS, TrainConfig, check_history, make_trainer
 from .runner import check_run_folder, file_digest
 
@@ -398,26 +398,9 @@ def _write_history(path: Path, history: dict) -> None:
 # --------------------------------------------------------------------------- plots
 
 
-def _figure(nrows, ncols, size, layout=None):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=size, layout=layout)
-    FigureCanvasAgg(fig)
-    return fig, fig.subplots(nrows, ncols, squeeze=False)
-
-
-def _save(fig, path: Path, **margins_in) -> None:
-    """Write `fig`, laid out with `softforce.plots.fixed_layout`'s margins (in) unless it has a layout engine."""
-    if fig.get_layout_engine() is None:
-        fixed_layout(fig, **margins_in)
-    with _io.atomic_savefig(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-
-
 def _plots(out_dir: Path, model, ds: Dataset, history: dict) -> None:
     tr = ds.trials[0]
-    fig, ax = _figure(2, 1, (9, 5.5))
+    fig, ax = new_figure(2, 1, figsize=(9, 5.5), squeeze=False)
     ax[0, 0].plot(tr.t, tr.z_raw * 1e3, lw=0.6, color="0.6", label="raw")
     ax[0, 0].plot(tr.t, tr.z_filt * 1e3, lw=1.2, label="filtered (0.5 Hz, zero phase)")
     ax[0, 0].set_ylabel("position z (mm)")
@@ -427,18 +410,19 @@ def _plots(out_dir: Path, model, ds: Dataset, history: dict) -> None:
     ax[1, 0].plot(tr.t, tr.fz_filt, lw=1.2, label="filtered")
     ax[1, 0].set_ylabel("force fz (N)")
     ax[1, 0].set_xlabel("time (s)")
-    _save(fig, out_dir / "inputs_filtered.png", left_in=0.75, top_in=0.35, hspace_in=0.45)
+    save_figure(fig, out_dir / "inputs_filtered.png", dpi=110, margins_in=dict(left_in=0.75, top_in=0.35, hspace_in=0.45))
 
     xs, ys = ds.scaled("train")
-    fig, ax = _figure(1, 4, (12, 3))
+    fig, ax = new_figure(1, 4, figsize=(12, 3), squeeze=False)
     for j, (name, col) in enumerate(zip(("force", "z(t-1)", "z(t)", "target v"), (*xs.T, ys))):
         ax[0, j].hist(col, bins=60, color=f"C{j}")
         ax[0, j].set_title(f"{name} (scaled)")
     ax[0, 0].set_ylabel("training samples")
-    _save(fig, out_dir / "features_scaled.png", left_in=0.8, top_in=0.35, bottom_in=0.35, wspace_in=0.55)
+    save_figure(fig, out_dir / "features_scaled.png", dpi=110,
+                margins_in=dict(left_in=0.8, top_in=0.35, bottom_in=0.35, wspace_in=0.55))
 
     ep = np.arange(1, len(history["train_loss"]) + 1)
-    fig, ax = _figure(1, 2, (11, 4), layout="constrained")  # log axes' tick labels vary in width with the data
+    fig, ax = new_figure(1, 2, figsize=(11, 4), layout="constrained", squeeze=False)  # log axes' tick labels vary in width with the data
     ax[0, 0].semilogy(ep, history["train_loss"], label="train")
     ax[0, 0].semilogy(ep, history["val_loss"], label="validation")
     ax[0, 0].set_xlabel("epoch")
@@ -450,9 +434,9 @@ def _plots(out_dir: Path, model, ds: Dataset, history: dict) -> None:
     ax[0, 1].set_xlabel("epoch")
     ax[0, 1].set_ylabel("MAE (m/s)")
     ax[0, 1].legend()
-    _save(fig, out_dir / "loss.png")
+    save_figure(fig, out_dir / "loss.png", dpi=110)
 
-    fig, ax = _figure(2, 2, (11, 8))
+    fig, ax = new_figure(2, 2, figsize=(11, 8), squeeze=False)
     for j, split in enumerate(("train", "test")):
         X, y = ds.split(split)
         p = predict(model, X)
@@ -477,7 +461,8 @@ def _plots(out_dir: Path, model, ds: Dataset, history: dict) -> None:
     ax[1, 1].set_xlabel("time (s)")
     ax[1, 1].set_ylabel("error (mm/s)")
     ax[1, 1].set_title("prediction error, whole sequence")
-    _save(fig, out_dir / "predictions.png", left_in=0.95, top_in=0.35, hspace_in=0.85, wspace_in=0.95)
+    save_figure(fig, out_dir / "predictions.png", dpi=110,
+                margins_in=dict(left_in=0.95, top_in=0.35, hspace_in=0.85, wspace_in=0.95))
 
 
 # --------------------------------------------------------------------------- command line

@@ -49,10 +49,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import trajectories as tr
-from .._io import OutputLock, atomic_savefig, atomic_write_json, write_manifest
+from .._io import OutputLock, atomic_write_json, write_manifest
 from ..cells import DEFAULT_CELL, check_cell, load_cell
 from ..config import add_config_arguments, check_fields, from_args, to_dict
 from ..errors import UsageError, check_range
+from ..plots import new_figure, save_figure
 from ..rollout import rollout
 from .runner import check_run_folder, file_digest
 from .study import KI_RANGE, KP_RANGE, load_feedforward, model_folder, parse_reference
@@ -174,12 +175,7 @@ class TuneConfig:
 
 
 def _plot_history(path: Path, res: TuneResult) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, axes = new_figure(1, 2, figsize=(10, 3.8))
     axes[0].semilogy(res.history["cost"])
     axes[0].set_xlabel("Adam step")
     axes[0].set_ylabel("batch MSE (N$^2$)")
@@ -190,10 +186,7 @@ def _plot_history(path: Path, res: TuneResult) -> None:
         axes[1].semilogy(res.history["ff_scale"], label="ff_scale")
     axes[1].set_xlabel("Adam step")
     axes[1].legend()
-    fig.tight_layout()
-    with atomic_savefig(path) as tmp:
-        fig.savefig(tmp, dpi=90)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 @cached_program
