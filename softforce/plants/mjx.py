@@ -238,6 +238,9 @@ class MJXPlant(Plant):
         mujoco.mj_forward(m, d)
         self.home_tip_z_m = float(d.site_xpos[self.tip_site_id, 2])
         self._home = mjx.put_data(m, d, impl=impl)
+        # A jit of its own inside every program that steps this plant: JAX traces MJX's step once per process
+        # and argument types, not once per program (the compiled code is the same: XLA inlines it).
+        self._substep_jit = jax.jit(self._mjx_substep)
 
     def _settings(self) -> tuple:
         """Equal plants: the same compiled model (from any file) and the same settings (`softforce.plants.base.Plant`)."""
@@ -303,6 +306,9 @@ class MJXPlant(Plant):
         return physics.sponge_top_z_m - physics.data.site_xpos[self.tip_site_id, 2]
 
     def _physics_substep(self, params, physics: MJXPhysics, v_applied_mps, force_n):
+        return self._substep_jit(physics, v_applied_mps, force_n)
+
+    def _mjx_substep(self, physics: MJXPhysics, v_applied_mps, force_n):
         d = physics.data
         dtype = d.qpos.dtype
         qdot, jac_pos = self.joint_command(physics, jnp.asarray(v_applied_mps, dtype))
