@@ -43,8 +43,10 @@ def main() -> None:
 
     def on_duration(event, duration_secs, **_):
         if event in COMPILE_EVENTS:
+            # softforce.jit.CompileAhead's threads compile later stages' programs while earlier stages run
+            ahead = threading.current_thread().name.startswith("softforce-compile") and stage[0] in ("collect", "train")
             with lock:
-                d = per_stage.setdefault(stage[0], {})
+                d = per_stage.setdefault("ahead (beside collect and train)" if ahead else stage[0], {})
                 key = event.rsplit("/", 1)[-1].replace("_duration", "_s")
                 d[key] = d.get(key, 0.0) + duration_secs
                 d["compiles"] = d.get("compiles", 0) + (event == COMPILE_EVENTS[-1])
@@ -57,13 +59,18 @@ def main() -> None:
             marks.append((stage[0], time.perf_counter()))
         elif "finished in" in msg and msg.startswith("["):
             stage[0] = "report"
+            marks.append(("report", time.perf_counter()))
         print(msg, flush=True)
 
     t0 = time.perf_counter()
     res = reproduce(args.out, SCALES[args.scale], progress=False, log=log)
     total = time.perf_counter() - t0
-    walls = res["timings_s"]
+    walls = dict(res["timings_s"])
+    walls["setup"] = round(marks[0][1] - t0, 3) if marks else None
+    walls["report"] = round(t0 + total - marks[-1][1], 3) if marks and marks[-1][0] == "report" else None
     rows = {}
+    for name in [n for n in walls if n not in per_stage]:
+        per_stage[name] = {}  # a stage that compiled nothing (its programs were compiled earlier)
     for name, d in per_stage.items():
         comp = sum(v for k, v in d.items() if k.endswith("_s"))
         rows[name] = {"wall_s": walls.get(name), "compile_s": round(comp, 2)} | {k: round(v, 2) for k, v in d.items()}
