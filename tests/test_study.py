@@ -217,3 +217,21 @@ def test_the_compiled_ahead_calls_are_the_calls_reproduce_makes(tiny_study, tmp_
         assert fn_a.fn is fn_r.fn
         assert avals(args_a) == avals(args_r)
     assert rp._ahead_calls(cfg, cell, tiny_study, done, plant, plant, tcfg, tune_keys, eval_keys) == []  # all done
+
+
+@pytest.mark.e2e
+def test_a_run_that_compiles_ahead_gives_the_same_bits(tiny_study, tmp_path, monkeypatch):
+    """Off the CPU, reproduce compiles its searches and evaluation while collect and train run. Forced on here,
+    on the CPU, the tiny study gives the very results and traces of the suite's run without it. In the fast
+    suite: `test_the_compiled_ahead_calls_are_the_calls_reproduce_makes` (the same programs) and
+    `test_compile_ahead_compiles_beside_the_caller_and_stops_on_an_error`."""
+    from softforce.jobs import reproduce as rp
+
+    monkeypatch.setattr(rp, "_compile_ahead", lambda: True)
+    res = rp.reproduce(tmp_path / "run", rp.SCALES["tiny"], progress=False, log=lambda *_: None)
+    want = json.loads((tiny_study / "results.json").read_text())
+    res, want = json.loads(json.dumps(res)), dict(want)
+    for r in (res, want):
+        r.pop("timings_s")
+    assert res == want
+    assert (tmp_path / "run" / "stages" / "traces.npz").read_bytes() == (tiny_study / "stages" / "traces.npz").read_bytes()

@@ -209,7 +209,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     # The searches' and the evaluation's programs depend on the shapes of collect's and train's results, not on
     # their values: off the CPU they compile while those stages run. On a CPU, XLA runs collect and train on
     # every core, and a compile beside them slowed them 2-3x (docs/performance.md): nothing compiles ahead.
-    ahead = [] if jax.default_backend() == "cpu" else _ahead_calls(
+    ahead = [] if not _compile_ahead() else _ahead_calls(
         cfg, cell, out, Stages(out, log=lambda _: None), tune_plant, eval_plant, tcfg, tune_keys, eval_keys)
     with CompileAhead(ahead):
         # 1. collect
@@ -368,6 +368,11 @@ def _evaluate_calls(cfg, cell, plant, gains, ac_best, ff, keys):
                   (jnp.asarray(pi["kp_mps_per_n"]), jnp.asarray(pi["ki_mps_per_ns"]), _reference("sinusoid", "old"), keys)),
     }
     return fixed, ac, settings, programs
+
+
+def _compile_ahead() -> bool:
+    """Whether this process compiles the later stages' programs while collect and train run: off the CPU."""
+    return jax.default_backend() != "cpu"
 
 
 def _tune_calls(cfg, cell, stages, plant, ff, keys) -> list:
