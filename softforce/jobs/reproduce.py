@@ -14,6 +14,9 @@ finished stages):
    trains two episodes on the old reference and keeps learning while evaluated.
 6. ``report``: ``results.json``, ``tables.md``, PNG plots, a one-screen summary and every tuned
    controller saved under ``controllers/`` (`softforce.online.load_controller`).
+
+Off the CPU, the programs of stages 3 to 5 compile while stages 1 and 2 run (`softforce.jit.CompileAhead`:
+they depend on those stages' shapes, not their values); on a CPU, XLA runs stages 1 and 2 on every core.
 """
 
 from __future__ import annotations
