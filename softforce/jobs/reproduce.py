@@ -242,7 +242,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     # 3. tune the fixed-gain controllers: one batched call per controller, shape and search range
     if stage("tune"):
         search = fixed_cases_fn(tune_plant, cell, False, True)
-        compile_together(_tune_calls(cfg, cell, stages, tune_plant, ff, tune_keys))  # with the actor-critic's search
+        compile_together(_tune_calls(cfg, cell, stages, tune_plant, ff, tune_keys))  # both searches; a no-op if compiled ahead
         best = {}
         jobs = [(n, sh) for n in FIXED_GAIN for sh in SHAPES]
         for name, shape in (tqdm(jobs, desc="tune", unit="search") if progress else jobs):
@@ -270,7 +270,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
         fixed, ac, settings, programs = _evaluate_calls(cfg, cell, eval_plant, gains, ac_best, ff, eval_keys)
         if progress:
             log(f"[evaluate] {len(fixed)} fixed-gain and {len(ac)} actor-critic cases x {cfg.eval_seeds} seeds on {cfg.eval_plant}")
-        compile_together(programs.values())  # compiled ahead, unless the earlier stages were done before this run
+        compile_together(programs.values())  # on a CPU, here in parallel; elsewhere compiled ahead already (a no-op)
         run = {name: fn(*args) for name, (fn, args) in programs.items()}
         (f_scores, f_trace), (a_scores, a_trace, a_curve) = run["fixed"], run["ac"]
         cases = [(case, f_scores, f_trace, i) for i, case in enumerate(fixed)] + [(case, a_scores, a_trace, i) for i, case in enumerate(ac)]
