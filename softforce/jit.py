@@ -99,9 +99,7 @@ class CompileAhead:
 
     Args:
       calls: ``(fn, args)`` pairs: a `jax.jit` / `fast_jit` function or a `BoundJit`, and the positional
-        arguments (or `jax.ShapeDtypeStruct` objects) of the call to come, compiled in the order given; or
-        a function of no arguments that returns them, called in the background too (building arguments
-        runs JAX operations, which take time on an accelerator).
+        arguments (or `jax.ShapeDtypeStruct` objects) of the call to come, compiled in the order given.
       max_workers: threads at most (default: the machine's CPU count); 0 compiles nothing ahead (the calls
         compile where they run).
 
@@ -115,27 +113,17 @@ class CompileAhead:
     """
 
     def __init__(self, calls, *, max_workers: int | None = None):
-        self._source = calls if callable(calls) else None
-        self._queue = collections.deque(() if callable(calls) else calls)
+        self._queue = collections.deque(calls)
         self._stop = threading.Event()
         self._done = 0
         self._lock = threading.Lock()
-        workers = (os.cpu_count() or 1) if max_workers is None else max(0, max_workers)
-        if self._source is None:
-            workers = min(workers, len(self._queue))
+        workers = min(len(self._queue), (os.cpu_count() or 1) if max_workers is None else max(0, max_workers))
         self._threads = [threading.Thread(target=self._work, name=f"softforce-compile-{i}", daemon=True)
                          for i in range(workers)]
         for t in self._threads:
             t.start()
 
     def _work(self) -> None:
-        with self._lock:  # the first thread builds the calls; the others wait for them
-            if self._source is not None:
-                source, self._source = self._source, None
-                try:
-                    self._queue.extend(source())
-                except Exception:  # noqa: BLE001, S110 - the calls then compile where they run
-                    pass
         while not self._stop.is_set():
             try:
                 call = self._queue.popleft()

@@ -268,24 +268,3 @@ def test_compile_seconds_are_the_union_of_the_spans_of_every_thread():
     assert c.snapshot().seconds == pytest.approx(7.0 + 1.0 + 0.5)
     c.on_span("/some/other/event", 20.0, 30.0)
     assert c.snapshot().seconds == pytest.approx(8.5)
-
-
-def test_compile_ahead_builds_its_calls_in_the_background():
-    """`CompileAhead` given a function builds the calls in its first thread (reproduce's arguments are JAX
-    operations); a function that fails leaves the calls to compile where they run."""
-    import jax.numpy as jnp
-
-    from softforce.jit import CompileAhead
-
-    cube = jax.jit(lambda x: x ** 3)
-    with CompileAhead(lambda: [(cube, (jnp.arange(6.0) + 1.0,))], max_workers=2) as ahead:
-        pass
-    assert ahead.compiled == 1
-    x = jnp.asarray(np.full(6, 2.0, np.float32))
-    before = compile_stats()
-    assert float(np.asarray(cube(x))[0]) == 8.0 and (compile_stats() - before).programs == 0
-
-    def broken():
-        raise ValueError("a placeholder of the wrong structure")
-
-    assert CompileAhead(broken).compiled == 0

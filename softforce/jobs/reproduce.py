@@ -212,9 +212,9 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     # The searches' and the evaluation's programs depend on the shapes of collect's and train's results, not on
     # their values: off the CPU they compile while those stages run. On a CPU, XLA runs collect and train on
     # every core, and a compile beside them slowed them 2-3x (docs/performance.md): nothing compiles ahead.
-    ahead = functools.partial(_ahead_calls, cfg, cell, out, Stages(out, log=lambda _: None), tune_plant, eval_plant, tcfg,
-                              tune_keys, eval_keys)
-    with CompileAhead(ahead if _compile_ahead() else []):
+    ahead = [] if not _compile_ahead() else _ahead_calls(
+        cfg, cell, out, Stages(out, log=lambda _: None), tune_plant, eval_plant, tcfg, tune_keys, eval_keys)
+    with CompileAhead(ahead):
         # 1. collect
         if stage("collect"):
             from .collect import CollectConfig, collect, plot_collected, write_collected
