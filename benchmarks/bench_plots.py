@@ -64,14 +64,14 @@ def main() -> None:
         report.write_plots(out, r, traces)  # warm-up: fonts, imports
         for _ in range(args.rounds):
             for name, layout in (("tight_layout", _tight), ("fixed_layout", fixed)):
-                plots.fixed_layout = report.fixed_layout = layout
+                plots.fixed_layout = layout  # what plots.save_figure lays every grid out with
                 t0 = time.perf_counter()
                 report.write_plots(out, r, traces)
                 t1 = time.perf_counter()
                 plots.position_tracking(out / "tracking.png", t, rows, title="collected trials")
                 times[name]["report"].append(t1 - t0)
                 times[name]["collect"].append(time.perf_counter() - t1)
-        plots.fixed_layout = report.fixed_layout = fixed
+        plots.fixed_layout = fixed
     med = {k: {p: statistics.median(v) for p, v in d.items()} for k, d in times.items()}
     for part in ("report", "collect"):
         a, b = med["fixed_layout"][part], med["tight_layout"][part]

@@ -43,10 +43,12 @@ def main() -> None:
 
     def on_duration(event, duration_secs, **_):
         if event in COMPILE_EVENTS:
-            # softforce.jit.CompileAhead's threads compile later stages' programs while earlier stages run
-            ahead = threading.current_thread().name.startswith("softforce-compile") and stage[0] in ("collect", "train")
+            # softforce.jit.CompileAhead's threads compile later stages' programs while earlier stages run (and
+            # between them); the same threads compile a stage's own programs inside tune and evaluate
+            ahead = (threading.current_thread().name.startswith("softforce-compile")
+                     and stage[0] not in ("tune", "tune_ac", "evaluate"))
             with lock:
-                d = per_stage.setdefault("ahead (beside collect and train)" if ahead else stage[0], {})
+                d = per_stage.setdefault("ahead (beside the earlier stages)" if ahead else stage[0], {})
                 key = event.rsplit("/", 1)[-1].replace("_duration", "_s")
                 d[key] = d.get(key, 0.0) + duration_secs
                 d["compiles"] = d.get("compiles", 0) + (event == COMPILE_EVENTS[-1])

@@ -146,8 +146,7 @@ def hysteresis(path, loops, *, title: str = "", xlabel: str = DEPTH_LABEL, ylabe
       xlabel: x-axis label, with its unit.
       ylabel: y-axis label, with its unit.
     """
-    fig, ax = new_figure(1, 1, figsize=(6.4, 4.8), squeeze=False)
-    ax = ax[0, 0]
+    fig, ax = new_figure(figsize=(6.4, 4.8))
     for i, lp in enumerate(loops):
         color = lp.color or f"C{i % 10}"
         dashed = lp.style == "dashed"
