@@ -17,13 +17,17 @@ import pytest
 
 from softforce import cli
 from softforce import trajectories as tr
+from softforce._cache import compile_stats
 from softforce.cells import DEFAULT_CELL, load_cell
 from softforce.control import PController, PIController, PIParams, PParams
 from softforce.errors import UsageError
 from softforce.jobs import render, render_gl, robustness, sweep, tune
 from softforce.jobs.identify import simulated_log
 from softforce.jobs.render_signals import load_trace
-from softforce.jobs.runner import read_results
+from softforce.jobs.robustness_eval import make_evaluator as robust_evaluator
+from softforce.jobs.runner import ChunkPlan, read_results
+from softforce.jobs.sweep_eval import make_evaluator as sweep_evaluator
+from softforce.jobs.sweep_eval import shard_rows, sweep_points
 from softforce.jobs.tune_grad import plant_params as tune_plant_params
 from softforce.plants import AxisPlant
 from softforce.rollout import rollout
@@ -53,16 +57,25 @@ def _cell_json(path, cell):
 
 @functools.cache
 def _direct(controller: str):
+    """A jitted rollout of `controller` on the old sinusoid, ``fn(plant_params, key, kp, ki) -> trace``."""
     plant = AxisPlant()
     ref = tr.study_force_reference("sinusoid", "old", n_samples=N)
-    ctrl, params = (PIController(), PIParams(KP, KI)) if controller == "PI" else (PController(), PParams(KP))
-    return jax.jit(lambda pp, k: rollout(plant, pp, ctrl, params, k, force_ref=ref).trace)
+
+    def run(pp, k, kp, ki):
+        ctrl, params = (PIController(), PIParams(kp, ki)) if controller == "PI" else (PController(), PParams(kp))
+        return rollout(plant, pp, ctrl, params, k, force_ref=ref).trace
+
+    return jax.jit(run)
 
 
-def _direct_mse(controller, cell, seed):
+def _direct_mse(controller, cell, seed, kp=KP, ki=KI):
     pp = load_cell(cell).plant_params(AxisPlant().default_params())
-    trace = _direct(controller)(pp, jax.random.fold_in(jax.random.key(0), seed))
+    trace = _direct(controller)(pp, jax.random.fold_in(jax.random.key(0), seed), kp, ki)
     return float(np.mean((np.asarray(trace.force_ref_n) - np.asarray(trace.force_n)) ** 2))
+
+
+def _other(cell):
+    return "study" if cell == "ideal" else "ideal"
 
 
 def test_the_default_is_the_study_cell():
@@ -80,6 +93,16 @@ def test_sweep(tmp_path, cell):
     _cell_json(out / "cell.json", cell)
     assert json.loads((out / "config.json").read_text())["cell"] == cell
     np.testing.assert_allclose(read_results(out / "results.csv")["mse"], [_direct_mse("PI", cell, 0)], rtol=1e-5)  # the rollout ran on the cell
+
+    # The sweep's program takes the cell as an argument: the same sweep on another cell compiles nothing
+    # new (the program the command just ran) and gets that cell's answer.
+    cfg = sweep.SweepConfig(kp=(KP,), ki=(KI,), references=("sinusoid/old",), n_seeds=1, n_steps=N, cell=_other(cell))
+    fn, sharding = sweep_evaluator(cfg)
+    rows, _ = ChunkPlan.fixed(cfg.n_points, cfg.chunk_size, multiple=len(jax.devices())).rows(sweep_points(cfg), 0)
+    before = compile_stats()
+    mse = np.asarray(fn(shard_rows(rows, sharding))["mse"])[0]
+    assert (compile_stats() - before).programs == 0
+    np.testing.assert_allclose(mse, _direct_mse("PI", _other(cell), 0), rtol=1e-5)
 
 
 def test_a_sweep_on_a_changed_cell_file_does_not_resume(tmp_path, capsys):
@@ -126,16 +149,12 @@ def test_robust(tmp_path, cell):
     nominal = np.flatnonzero(cols["factor"] == "stiffness")  # the stiffness curve at 1: the nominal cell
     assert len(nominal) == 1
     kp = robustness.DEFAULT_GAINS["P/sinusoid"]["kp_mps_per_n"]
-    np.testing.assert_allclose(cols["mse"][nominal[0]], _direct_p_mse(kp, cell), rtol=1e-5)
-
-
-def _direct_p_mse(kp, cell):
-    plant = AxisPlant()
-    pp = load_cell(cell).plant_params(plant.default_params())
-    ref = tr.study_force_reference("sinusoid", "old", n_samples=N)
-    trace = jax.jit(lambda k: rollout(plant, pp, PController(), PParams(kp), k, force_ref=ref).trace)(
-        jax.random.fold_in(jax.random.key(0), 0))
-    return float(np.mean((np.asarray(trace.force_ref_n) - np.asarray(trace.force_n)) ** 2))
+    np.testing.assert_allclose(cols["mse"][nominal[0]], _direct_mse("P", cell, 0, kp=kp), rtol=1e-5)
+    # One program per plant and controller family serves every cell (the cell is its last argument).
+    plant = robustness.shared_plant("axis")
+    mine, other = (robust_evaluator(plant, "fixed", ("sinusoid/old",), N, False, c) for c in (cell, _other(cell)))
+    assert mine.fn is other.fn
+    assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(mine.base), jax.tree.leaves(other.base)))
 
 
 @pytest.fixture(scope="module")
@@ -162,7 +181,7 @@ def test_render_simulates_the_cell(cell):
     trace, info = render.simulate(render.RenderConfig(cell=cell, plant="axis", seconds=N * tr.DT_S, kp_mps_per_n=KP,
                                                       ki_mps_per_ns=KI))
     assert info["cell"] == load_cell(cell).to_dict()
-    direct = _direct("PI")(load_cell(cell).plant_params(AxisPlant().default_params()), jax.random.key(0))
+    direct = _direct("PI")(load_cell(cell).plant_params(AxisPlant().default_params()), jax.random.key(0), KP, KI)
     np.testing.assert_allclose(trace.force_n, np.asarray(direct.force_n), rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(trace.depth_m, np.asarray(direct.depth_m), rtol=1e-6, atol=1e-12)
 

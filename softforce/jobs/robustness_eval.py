@@ -38,7 +38,7 @@ from ..contact import HystereticSponge, scaled_sponge
 from ..control import ActorCriticController
 from ..errors import UsageError
 from ..metrics import score_rollout
-from ..jit import fast_jit
+from ..jit import BoundJit, fast_jit
 from ..rollout import rollout, rollout_trials
 from .study import (
     AC_RANGES,
@@ -215,23 +215,24 @@ def train_ac_nominal(plant, shape: str, hyper: dict, n_train: int, keys, n_steps
         return {"actor_w": z, "critic_w": z.copy(), "samples": np.zeros(n, np.int32), "status": np.zeros(n, np.int32)}
     ref = tr.study_force_reference(shape, "old", n_samples=n_steps)
     refs = jax.tree_util.tree_map(lambda a: jnp.stack([a] * n_train), ref)
-    out = _ac_trainer(plant, load_cell(cell))({k: jnp.asarray(v, float) for k, v in hyper.items()}, refs, keys)
+    base = load_cell(cell).plant_params(plant.default_params())
+    out = _ac_trainer(plant)({k: jnp.asarray(v, float) for k, v in hyper.items()}, refs, keys, base)
     return {k: np.asarray(v) for k, v in out.items()}
 
 
 @functools.lru_cache(maxsize=None)
-def _ac_trainer(plant, cell):
-    """One compiled nominal training on `cell` for every shape and episode count (the references are arguments)."""
+def _ac_trainer(plant):
+    """One compiled nominal training for every cell, shape and episode count (the cell's plant parameters and
+    the references are arguments)."""
     ctrl = ActorCriticController()
-    base = cell.plant_params(plant.default_params())
 
-    def one(c, refs, key):
+    def one(c, refs, key, base):
         out = rollout_trials(plant, base, ctrl, ac_params(None, c), key, force_refs=refs)
         s = out.ctrl_state
         return {"actor_w": s.actor_w, "critic_w": s.critic_w, "samples": s.samples,
                 "status": jnp.bitwise_or.reduce(out.status).astype(jnp.int32)}
 
-    return fast_jit(jax.vmap(one, in_axes=(None, None, 0)))
+    return fast_jit(jax.vmap(one, in_axes=(None, None, 0, None)))
 
 
 def eval_keys(seed: int, seeds) -> jax.Array:
@@ -240,7 +241,6 @@ def eval_keys(seed: int, seeds) -> jax.Array:
     return jax.vmap(lambda s: jax.random.fold_in(master, s))(jnp.asarray(seeds, jnp.int32))
 
 
-@functools.lru_cache(maxsize=None)
 def make_evaluator(plant, kind: str, references: tuple[str, ...], n_steps: int, with_ff: bool, cell=DEFAULT_CELL):
     """The jitted, vmapped evaluation of one controller family on rows of a chunk.
 
@@ -261,18 +261,27 @@ def make_evaluator(plant, kind: str, references: tuple[str, ...], n_steps: int, 
       `robustness_points` arrays (B,), ``ctrl`` per-row controller arrays (fixed: ``kp``,
       ``ki``, ``ffw``; ac: the hyperparameters, ``actor_w``, ``critic_w``, ``samples``,
       ``learn``), ``ff`` the feedforward pytree or None; returns the metrics, each (B,)
-      (``transition_samples`` (B, n_onsets)).
+      (``transition_samples`` (B, n_onsets)). It is a `softforce.jit.BoundJit`: the nominal cell's plant
+      parameters are the compiled program's last argument, so one program (built once per process)
+      serves every cell.
     """
     base = load_cell(cell).plant_params(plant.default_params())
     if not isinstance(base.contact, HystereticSponge):
         raise UsageError(f"robustness scales a HystereticSponge; the plant's contact law is a {type(base.contact).__name__}")
+    return BoundJit(_program(plant, kind, references, n_steps, with_ff), base)
+
+
+@functools.lru_cache(maxsize=None)
+def _program(plant, kind: str, references: tuple[str, ...], n_steps: int, with_ff: bool):
+    """`make_evaluator`'s program, ``batch(seed, rows, ctrl, ff, base)``: the nominal cell's plant parameters
+    are its last argument, not constants in it, so one program serves every cell (tests/test_robustness.py)."""
     refs = [tr.study_force_reference(*parse_reference(name), n_samples=n_steps) for name in references]
     ref_value = jnp.stack([r.value for r in refs])
     ref_rate = jnp.stack([r.rate for r in refs])
     is_step = jnp.asarray([parse_reference(name)[0] == "step" for name in references])
     onsets = tr.study_step_onsets(n_samples=n_steps)
 
-    def one(master, row, c, ff):
+    def one(master, row, c, ff, base):
         pp = cell_params(base, row["stiffness_scale"], row["recovery_scale"], row["latency_steps"], row["force_noise_std_n"])
         ref = tr.Reference(value=ref_value[row["reference"]], rate=ref_rate[row["reference"]])
         key = jax.random.fold_in(master, row["seed"])
@@ -291,9 +300,9 @@ def make_evaluator(plant, kind: str, references: tuple[str, ...], n_steps: int, 
         s = score_rollout(out.trace, out.status, onsets, is_step=is_step[row["reference"]], stop_step=out.stop_step)
         return {k: s[k] for k in _EVALUATED}
 
-    def batch(seed, rows, c, ff):
+    def batch(seed, rows, c, ff, base):
         master = jax.random.key(seed)
-        return jax.vmap(one, in_axes=(None, 0, 0, None))(master, rows, c, ff)
+        return jax.vmap(one, in_axes=(None, 0, 0, None, None))(master, rows, c, ff, base)
 
     return fast_jit(batch)
 

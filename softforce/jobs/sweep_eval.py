@@ -17,6 +17,8 @@ Examples:
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -26,6 +28,7 @@ from .. import trajectories as tr
 from ..cells import load_cell
 from ..contact import scaled_sponge
 from ..errors import UsageError
+from ..jit import BoundJit
 from ..rollout import SafetyLimits, batch_axes, rollout_batch
 from .study import make_controller, parse_reference
 
@@ -130,7 +133,10 @@ def make_evaluator(cfg, plant=None, plant_params=None, safety: SafetyLimits = Sa
     Returns:
       ``(fn, sharding)``: ``fn(points)`` takes a dict of arrays shaped (B,) like
       `sweep_points` (B a multiple of the device count), sharded with ``sharding``
-      (`shard_rows`), and returns a dict of `METRICS`, each (B,), replicated on every device.
+      (`shard_rows`), and returns a dict of `METRICS`, each (B,), replicated on every device. It is a
+      `softforce.jit.BoundJit`: the base plant parameters are bound as the compiled program's last
+      argument, so the program of one plant, controller, reference set, horizon and seed serves
+      every cell (built once per process).
 
     Examples:
       Building the function is cheap; it compiles on its first call:
@@ -156,34 +162,43 @@ def make_evaluator(cfg, plant=None, plant_params=None, safety: SafetyLimits = Sa
         raise UsageError(
             f"sweeps scale a HystereticSponge's stiffness and recovery times; got a {type(base.contact).__name__}"
         )
-    n = cfg.n_steps
-    refs = [tr.study_force_reference(*parse_reference(name), n_samples=n) for name in cfg.references]
+    devices = tuple(jax.devices() if devices is None else devices)
+    program, sharded = _program(plant, cfg.controller, tuple(cfg.references), cfg.n_steps, cfg.seed, safety, devices)
+    return BoundJit(program, base), sharded
+
+
+@functools.lru_cache(maxsize=None)
+def _program(plant, controller: str, references: tuple, n_steps: int, seed: int, safety: SafetyLimits, devices: tuple):
+    """The jitted sweep of one plant, controller, reference set, horizon, seed and mesh, as ``batch(points, base)``:
+    the base plant parameters (the cell) are its last argument, not constants in it, so that one program
+    serves every cell and a changed cell parameter compiles nothing new (tests/test_sweep.py)."""
+    refs = [tr.study_force_reference(*parse_reference(name), n_samples=n_steps) for name in references]
     ref_value = jnp.stack([r.value for r in refs])
     ref_rate = jnp.stack([r.rate for r in refs])
-    is_step = jnp.asarray([parse_reference(name)[0] == "step" for name in cfg.references])
-    onsets = tr.study_step_onsets(n_samples=n)
-    master = jax.random.key(cfg.seed)
+    is_step = jnp.asarray([parse_reference(name)[0] == "step" for name in references])
+    onsets = tr.study_step_onsets(n_samples=n_steps)
 
     def scores(trace, status, stop_step, first_bad_step, ref_i):
         s = metrics_lib.score_rollout(trace, status, onsets, is_step=is_step[ref_i], stop_step=stop_step)
         s["first_bad_step"] = first_bad_step.astype(jnp.int32)
         return {k: s[k] for k in METRICS}
 
-    mesh = jax.sharding.Mesh(np.asarray(jax.devices() if devices is None else devices), ("sweep",))
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("sweep",))
     sharded = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("sweep"))
     replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
 
-    def batch(points):
-        kp, ki, ref_i, k_scale, t_scale, seed = (points[k] for k in POINT_KEYS)
+    def batch(points, base):
+        kp, ki, ref_i, k_scale, t_scale, seed_i = (points[k] for k in POINT_KEYS)
         params = base.replace(contact=jax.vmap(scaled_sponge, in_axes=(None, 0, 0))(base.contact, k_scale, t_scale))
-        ctrl, cparams = make_controller(cfg.controller, kp, ki)
-        keys = jax.vmap(lambda s: jax.random.fold_in(master, s))(seed)
+        ctrl, cparams = make_controller(controller, kp, ki)
+        master = jax.random.key(seed)
+        keys = jax.vmap(lambda s: jax.random.fold_in(master, s))(seed_i)
         ref = tr.Reference(value=ref_value[ref_i], rate=ref_rate[ref_i])
         out = rollout_batch(plant, params, ctrl, cparams, keys, in_axes=(batch_axes(params, "contact"), 0),
                             force_ref=ref, safety=safety)
         return jax.vmap(scores)(out.trace, out.status, out.stop_step, out.first_bad_step, ref_i)
 
-    return jax.jit(batch, in_shardings=(sharded,), out_shardings=replicated), sharded
+    return jax.jit(batch, in_shardings=(sharded, replicated), out_shardings=replicated), sharded
 
 
 def shard_rows(rows: dict[str, np.ndarray], sharding) -> dict[str, jax.Array]:
