@@ -243,7 +243,7 @@ class Checkpoint:
                 raise refuse(f"leaf {_show(keys)} is {exp[1]} of shape {exp[0]} in the expected tree, "
                              f"{got[1]} of shape {got[0]} in the file")
             v = saved[keys]
-            out.append(jnp.asarray(v) if isinstance(ref, jax.Array) and not isinstance(v, jax.Array) else v)
+            out.append(jax.device_put(v) if isinstance(ref, jax.Array) and not isinstance(v, jax.Array) else v)
         return jax.tree_util.tree_unflatten(treedef, out)
 
 

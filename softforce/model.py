@@ -30,6 +30,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from pathlib import Path
 
@@ -148,7 +149,7 @@ class NeuralParams:
           [(3, 8), (8, 1)]
         """
         sizes = (len(FEATURE_NAMES), *hidden, 1)
-        z = lambda *shape: jnp.zeros(shape, jnp.float32)  # noqa: E731
+        z = lambda *shape: jax.device_put(np.zeros(shape, np.float32))  # noqa: E731 (no program compiled per shape)
         return cls(
             kernels=tuple(z(i, o) for i, o in zip(sizes[:-1], sizes[1:])), biases=tuple(z(o) for o in sizes[1:]),
             x_mean=z(3), x_scale=z(3), y_mean=z(), y_scale=z(),
@@ -240,7 +241,7 @@ class SpongeModel:
     @classmethod
     def init(cls, key, hidden=(32, 32), x_scaler: Scaler | None = None, y_scaler: Scaler | None = None, meta=None):
         """An untrained model (random weights, identity scalers unless given)."""
-        graphdef, state = nnx.split(SpongeMLP(3, tuple(hidden), rngs=nnx.Rngs(params=key)))
+        graphdef, state = _init_module(tuple(hidden))(key)
         xs = x_scaler or Scaler(mean=np.zeros(3), scale=np.ones(3))
         ys = y_scaler or Scaler(mean=np.zeros(()), scale=np.ones(()))
         return cls(neural_params_from_state(graphdef, state, xs, ys), dict(meta or {}))
@@ -268,6 +269,14 @@ class SpongeModel:
 
 
 _apply_jit = jax.jit(apply)
+
+
+@functools.lru_cache(maxsize=None)
+def _init_module(hidden: tuple[int, ...]):
+    """``key -> (graphdef, state)`` of a freshly initialised `SpongeMLP`, the initialisers run as one program."""
+    graphdef = nnx.graphdef(nnx.eval_shape(lambda: SpongeMLP(3, hidden, rngs=nnx.Rngs(0))))
+    state = jax.jit(lambda key: nnx.split(SpongeMLP(3, hidden, rngs=nnx.Rngs(params=key)))[1])
+    return lambda key: (graphdef, state(key))
 
 
 def predict(model: SpongeModel | NeuralParams, X) -> np.ndarray:

@@ -33,6 +33,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import operator
 
 import jax
@@ -129,9 +130,20 @@ class ReferenceSpec:
     unit: str
 
     def make(self, n_samples: int = EPISODE_SAMPLES, dt_s: float = DT_S) -> Reference:
-        """Sample this reference (see `sinusoid` and `square_step`)."""
+        """Sample this reference (see `sinusoid` and `square_step`): one compiled program per reference and
+        length, not one per array operation (the same bits)."""
+        if isinstance(dt_s, (int, float)) and isinstance(n_samples, int):
+            return _sampled(self.shape, n_samples)(self.amplitude, self.frequency_hz, float(dt_s))
         fn = sinusoid if self.shape == "sinusoid" else square_step
         return fn(self.amplitude, self.frequency_hz, n_samples=n_samples, dt_s=dt_s)
+
+
+@functools.lru_cache(maxsize=None)
+def _sampled(shape: str, n_samples: int):
+    # amplitude, frequency and dt are arguments: as constants XLA would fold the reference at compile time,
+    # with other sin/cos arithmetic than the compiled code's
+    fn = sinusoid if shape == "sinusoid" else square_step
+    return jax.jit(lambda a, f, dt: fn(a, f, n_samples=n_samples, dt_s=dt))
 
 
 STUDY_REFERENCES: dict[str, ReferenceSpec] = {

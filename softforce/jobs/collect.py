@@ -199,6 +199,7 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
     refs, fams = _references(cfg, k_ref), _families(cfg)
     scale = 1.0 + cfg.stiffness_spread * jax.random.uniform(k_sponge, (cfg.n_trials,), minval=-1.0, maxval=1.0)
     keys = jax.random.split(k_run, cfg.n_trials)
+    refs, scale = jax.device_get((refs, scale))  # chunks are sliced on the host: no gather program per chunk size
     cparams = ComplianceParams(cfg.a_mps_per_n, cfg.kp_per_s)
     chunks = []
     starts = range(0, cfg.n_trials, cfg.chunk_trials)

@@ -243,7 +243,7 @@ def run_train(
                          resume_with="the same logs and options (or more --epochs)", compatible=_continues)
 
         key = jax.random.key(config.seed)
-        state = trainer.init(key)
+        state = jax.jit(trainer.init)(key)  # one program, not one per initialiser (the same bits)
         history = {k: [] for k in HISTORY_KEYS}
         resumed_from = 0
         if resume:
