@@ -166,7 +166,7 @@ def butterworth_coeffs(cutoff_hz: float, sample_rate_hz: float, order: int = 2) 
     """
     fc, fs, order = _check_design(cutoff_hz, sample_rate_hz, order)
     b, a, zi = _design(fc, fs, order)
-    return ButterworthCoeffs(b=jnp.asarray(b), a=jnp.asarray(a), zi=jnp.asarray(zi))
+    return ButterworthCoeffs(*jax.device_put((b, a, zi)))  # on the device without a compiled program
 
 
 def filtfilt_padlen(order: int) -> int:

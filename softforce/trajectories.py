@@ -331,8 +331,9 @@ def square_step_onsets(frequency_hz: float, n_samples: int = EPISODE_SAMPLES, dt
         )
     _check_dt(dt_s)
     _check_frequency("frequency_hz", frequency_hz, dt_s)
-    # Same arithmetic as `square_step` (in JAX's default float) so the indices agree.
-    h = int(_half_period_samples(float(frequency_hz), float(dt_s)))
+    # Same arithmetic as `square_step` (JAX's default float, IEEE in numpy too) so the indices agree.
+    f = np.dtype(jnp.result_type(float)).type
+    h = max(int(np.round(f(0.5) / (f(frequency_hz) * f(dt_s)))), 1)
     return np.arange(h, n, h, dtype=np.int64)
 
 

@@ -169,6 +169,14 @@ def _collect_fn(plant_name: str, devices: tuple):
     return fast_jit(batch, in_shardings=(shared, shared) + (by_trial,) * 3), by_trial, plant  # MJX on a CPU needs it
 
 
+@functools.partial(jax.jit, static_argnums=(1,))
+def _trial_keys(seed, n_trials: int, stiffness_spread):
+    """The references' key, each trial's stiffness scale and rollout key, of a collection's seed (one program)."""
+    k_ref, k_sponge, k_run = jax.random.split(jax.random.key(seed), 3)
+    scale = 1.0 + stiffness_spread * jax.random.uniform(k_sponge, (n_trials,), minval=-1.0, maxval=1.0)
+    return k_ref, scale, jax.random.split(k_run, n_trials)
+
+
 def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, faults=None, devices=None) -> dict:
     """Run the data collection; returns numpy arrays of shape (n_trials, n_samples).
 
@@ -194,11 +202,8 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
     if faults is not None:
         base = base.replace(faults=faults)
     plant.validate(base)
-    key = jax.random.key(cfg.seed)
-    k_ref, k_sponge, k_run = jax.random.split(key, 3)
+    k_ref, scale, keys = _trial_keys(cfg.seed, cfg.n_trials, cfg.stiffness_spread)
     refs, fams = _references(cfg, k_ref), _families(cfg)
-    scale = 1.0 + cfg.stiffness_spread * jax.random.uniform(k_sponge, (cfg.n_trials,), minval=-1.0, maxval=1.0)
-    keys = jax.random.split(k_run, cfg.n_trials)
     refs, scale = jax.device_get((refs, scale))  # chunks are sliced on the host: no gather program per chunk size
     cparams = ComplianceParams(cfg.a_mps_per_n, cfg.kp_per_s)
     chunks = []

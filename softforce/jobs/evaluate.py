@@ -209,16 +209,22 @@ def fixed_case_arrays(jobs):
         ffw.append(np.full(kp_.shape, 1.0 if name in FF_CONTROLLERS else 0.0))
         refs += [ref] * len(kp_)
     refs = None if refs[0] is None else stack_refs(refs)
-    return jnp.asarray(np.concatenate(kp)), jnp.asarray(np.concatenate(ki)), jnp.asarray(np.concatenate(ffw)), refs
+    return jax.device_put((_host_float(np.concatenate(kp)), _host_float(np.concatenate(ki)),
+                           _host_float(np.concatenate(ffw)))) + (refs,)
+
+
+def _host_float(x):
+    """`x` as a host array of JAX's default float (what ``jnp.asarray(x, float)`` gives, without a compiled program)."""
+    return np.asarray(x, jnp.result_type(float))
 
 
 def ac_candidate_arrays(shape, cands):
     """Actor-critic candidates as case arrays, with the study's reward weights for `shape`."""
     n = len(next(iter(cands.values())))
-    cj = {k: jnp.asarray(v, float) for k, v in cands.items() if k in AC_RANGES or k in ("lr_boost", "decay_samples")}
+    cj = {k: _host_float(v) for k, v in cands.items() if k in AC_RANGES or k in ("lr_boost", "decay_samples")}
     if "actor_w" in cands:
-        cj["actor_w"] = jnp.asarray(cands["actor_w"], float)
-    return cj | {k: jnp.full(n, v, float) for k, v in AC_STUDY[shape].items()}
+        cj["actor_w"] = _host_float(cands["actor_w"])
+    return jax.device_put(cj | {k: np.full(n, v, jnp.result_type(float)) for k, v in AC_STUDY[shape].items()})
 
 
 def host_scores(scores, shape, lo, hi):

@@ -144,6 +144,13 @@ SCALES = {
 # The pipeline
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _study_keys(seed, n_tune: int, n_eval: int):
+    """The searches' and the evaluation's keys of a run's seed (one program, not one per split)."""
+    k_tune, k_eval = jax.random.split(jax.random.key(seed))
+    return jax.random.split(k_tune, n_tune), jax.random.split(k_eval, n_eval)
+
+
 def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bool = True, log=print) -> dict:
     """Run the study end to end into `out_dir`; returns the results dict (also `results.json`).
 
@@ -207,8 +214,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
         log(f"[{name}] finished in {timings[name]:.1f} s")
 
     tune_plant, eval_plant = _plant(cfg.tune_plant), _plant(cfg.eval_plant)
-    k_tune, k_eval = jax.random.split(jax.random.key(cfg.seed))
-    tune_keys, eval_keys = jax.random.split(k_tune, cfg.tune_seeds), jax.random.split(k_eval, cfg.eval_seeds)
+    tune_keys, eval_keys = _study_keys(cfg.seed, cfg.tune_seeds, cfg.eval_seeds)
     from ..training import TrainConfig
 
     tcfg = TrainConfig(epochs=cfg.epochs, seed=cfg.seed)
@@ -292,7 +298,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
             tag = f"{name}|{shape}|{which}"
             for field, suffix in (("force_n", "force"), ("force_ref_n", "ref"), ("v_cmd_mps", "v"), ("stopped", "stopped"),
                                   ("contact", "contact")):
-                arrays[f"{tag}|{suffix}"] = np.asarray(getattr(trace, field)[i])
+                arrays[f"{tag}|{suffix}"] = np.asarray(getattr(trace, field))[i]
         res["ac_variants"] = {v: variant_entry(variants[v], departures) for v, departures in
                               (("faithful", []), ("searched", ["learning rates and exploration searched over AC_RANGES"]))}
         trial, failed = run["check"]
