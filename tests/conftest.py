@@ -111,12 +111,17 @@ def tiny_study(tmp_path_factory):
 
     from softforce.cli import main
 
-    root = tmp_path_factory.getbasetemp().parent  # shared by the workers of one run
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # shared by the workers of one run (without xdist, the parent holds earlier runs)
     out = root / "tiny_study"
     with FileLock(str(root / "tiny_study.lock")):
         if not (out / "results.json").exists():
             shutil.rmtree(out, ignore_errors=True)
+            before = compile_stats()
             assert main(["reproduce", "--out", str(out), *TINY_STUDY_ARGS, "--no-progress"]) == 0
+            spent = compile_stats() - before  # beside the run's folder, which the docs' pages check file by file
+            (root / "tiny_study_compiles.json").write_text(json.dumps({"programs": spent.programs}))
     return out
 
 

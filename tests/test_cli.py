@@ -40,8 +40,11 @@ def tiny_run(tmp_path_factory, tiny_study):
     return out
 
 
-def test_reproduce_tiny_writes_results(tiny_run):
+def test_reproduce_tiny_writes_results(tiny_run, tiny_study):
     r = json.loads((tiny_run / "results.json").read_text())
+    # Each stage's programs, not one per array operation (111 before the eager operations went; now 36;
+    # fewer where the worker had compiled some already).
+    assert json.loads((tiny_study.parent / "tiny_study_compiles.json").read_text())["programs"] <= 45
     for shape in ("sinusoid", "step"):
         for which in ("old", "new"):
             assert set(r[shape][which]) == {"P", "PI", "P+FF", "PI+FF", "AC"}
