@@ -393,6 +393,24 @@ def _jacobian(t, u_fixed, z, fz, *, law_name, dt, fit_d0):
     return jax.jacfwd(residual)(t)
 
 
+# The fit's few eager steps as one program each (the same arithmetic; not one program per operation).
+_to_theta_j = jax.jit(_to_theta, static_argnums=0)
+_from_theta_j = jax.jit(_from_theta, static_argnums=0)
+
+
+@jax.jit
+def _lbfgs_init(x):
+    return _strong(_lbfgs().init(x))
+
+
+def _unravel_like(tree, flat: np.ndarray):
+    """`flat` (the leaves of `tree` raveled and concatenated, as ``jax.flatten_util.ravel_pytree``) as numpy in
+    `tree`'s structure."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    parts = np.split(flat, np.cumsum([np.size(a) for a in leaves])[:-1])
+    return jax.tree_util.tree_unflatten(treedef, [p.reshape(np.shape(a)) for p, a in zip(parts, leaves)])
+
+
 def _identify(log, cfg, init, progress: bool) -> IdentifyResult:
     from .progress import bar as progress_bar
 
@@ -415,9 +433,8 @@ def _identify(log, cfg, init, progress: bool) -> IdentifyResult:
     z, fz, fit, hold = trial_arrays(log, cfg)
     if not fit.any():
         raise UsageError("no samples left to fit; lower holdout_fraction")
-    z, fz = jnp.asarray(z), jnp.asarray(fz)
-    fit_j, hold_j = jnp.asarray(fit), jnp.asarray(hold)
-    theta0 = _to_theta(cfg.law, p0)
+    z, fz, fit_j, hold_j = jax.device_put((z, fz, fit, hold))  # no program compiled per array
+    theta0 = _to_theta_j(cfg.law, p0)
     fit_d0 = source == "fit"
     u_start = theta0.pop("u_d0")
     static = {"law_name": cfg.law, "dt": dt}
@@ -439,7 +456,7 @@ def _identify(log, cfg, init, progress: bool) -> IdentifyResult:
     th, u = theta0, u_start
     if cfg.adam_steps:
         adam = {"lr": float(cfg.adam_lr), "steps": int(cfg.adam_steps)}
-        st = _adam(**adam).init(th)
+        st = jax.jit(_adam(**adam).init)(th)
         for _ in range(cfg.adam_steps):
             new, st, v = _adam_step(th, st, u, z, fz, fit_j, **static, **adam)
             keep(v, th, u)
@@ -451,16 +468,16 @@ def _identify(log, cfg, init, progress: bool) -> IdentifyResult:
     #    wherever the model keeps contact, so descent alone can stall on a too-deep preload).
     if fit_d0:
         d = np.r_[np.geomspace(1e-3, 3e-2, 30), MAX_PRELOAD_DEPTH_M / (1.0 + np.exp(-float(u)))]
-        cand = jnp.asarray(np.log(d / (MAX_PRELOAD_DEPTH_M - d)))
+        cand = jax.device_put(np.log(d / (MAX_PRELOAD_DEPTH_M - d)))
         losses = np.asarray(_loss_grid(th, cand, z, fz, fit_j, **static))
-        u = cand[int(np.nanargmin(losses))]
+        u = jax.device_put(np.asarray(cand)[int(np.nanargmin(losses))])
         keep(np.nanmin(losses), th, u)
     # 3. L-BFGS on everything fitted.
     if cfg.lbfgs_steps:
         x = th | {"u_d0": u} if fit_d0 else th
         u_fixed = u
         split = _split_u if fit_d0 else (lambda t: (t, u_fixed))
-        st = _strong(_lbfgs().init(x))  # the step returns strong types: a weak-typed start would compile it twice
+        st = _lbfgs_init(x)  # the step returns strong types: a weak-typed start would compile it twice
         prev, still = None, 0
         for _ in range(cfg.lbfgs_steps):
             new, st, v = _lbfgs_step(x, st, u_fixed, z, fz, fit_j, **static, fit_d0=fit_d0)
@@ -477,7 +494,7 @@ def _identify(log, cfg, init, progress: bool) -> IdentifyResult:
         keep(_objective_j(x, u_fixed, z, fz, fit_j, **static, fit_d0=fit_d0), *split(x))
     bar.close()
     _, th, u = best
-    law, d0_fit = _from_theta(cfg.law, th | {"u_d0": u})
+    law, d0_fit = _from_theta_j(cfg.law, th | {"u_d0": u})
     r_fit, r_hold = (float(v) for v in _rmses(th, u, z, fz, fit_j, hold_j, **static))
     i_fit, i_hold = (float(v) for v in _rmses(theta0, u_start, z, fz, fit_j, hold_j, **static))
     fit_idx = np.flatnonzero(fit.ravel())
@@ -515,9 +532,6 @@ def _std_errors(law_name: str, th: dict, jacobian, sigma2: float):
 
     `jacobian()` gives the fitted samples' residual Jacobian in the order of ``ravel_pytree(th)``.
     """
-    from jax.flatten_util import ravel_pytree
-
-    _, unravel = ravel_pytree(th)
     try:
         J = np.asarray(jacobian(), np.float64)
         norms = np.linalg.norm(J, axis=0)
@@ -526,7 +540,7 @@ def _std_errors(law_name: str, th: dict, jacobian, sigma2: float):
         return None
     var = np.clip(np.diag(cov), 0.0, None)
     var = np.where(norms > 1e-9 * max(norms.max(), 1e-300), var, np.nan)  # no sensitivity: not determined
-    sd = unravel(jnp.asarray(np.sqrt(var)))
+    sd = _unravel_like(th, np.asarray(np.sqrt(var), jnp.result_type(float)))
     out = {}
     for k, v in sd.items():
         v = np.asarray(v, float)
