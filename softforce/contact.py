@@ -331,15 +331,23 @@ def simulate_indentation(law, depth, dt, *, initial_depth_m=None) -> Indentation
         )
     if not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(law)):
         law.check()
-    depth = jnp.asarray(depth, dtype=float)
     if not isinstance(depth, jax.core.Tracer):
-        if depth.ndim == 0:
+        host = np.asarray(depth, dtype=float)
+        if host.ndim == 0:
             raise UsageError("depth must have a time axis (shape (..., T)); got a scalar")
-        if not bool(jnp.all(jnp.isfinite(depth))):
+        if not np.all(np.isfinite(host)):
             raise UsageError("depth must be finite (found NaN or inf)")
+    force, surface = _simulate(law, depth, dt, initial_depth_m)
+    return Indentation(force=force, surface=surface)
+
+
+@jax.jit
+def _simulate(law, depth, dt, initial_depth_m):
+    """`simulate_indentation`'s arithmetic as one program (inlined where it is traced; called eagerly, the
+    scan would compile again on every call)."""
+    depth = jnp.asarray(depth, dtype=float)
     init = jnp.zeros(depth.shape[:-1]) if initial_depth_m is None else jnp.broadcast_to(initial_depth_m, depth.shape[:-1])
     fn = lambda d, i: _simulate_1d(law, d, dt, i)  # noqa: E731
     for _ in range(depth.ndim - 1):
         fn = jax.vmap(fn)
-    force, surface = fn(depth, init)
-    return Indentation(force=force, surface=surface)
+    return fn(depth, init)

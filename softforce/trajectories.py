@@ -130,20 +130,9 @@ class ReferenceSpec:
     unit: str
 
     def make(self, n_samples: int = EPISODE_SAMPLES, dt_s: float = DT_S) -> Reference:
-        """Sample this reference (see `sinusoid` and `square_step`): one compiled program per reference and
-        length, not one per array operation (the same bits)."""
-        if isinstance(dt_s, (int, float)) and isinstance(n_samples, int):
-            return _sampled(self.shape, n_samples)(self.amplitude, self.frequency_hz, float(dt_s))
+        """Sample this reference (see `sinusoid` and `square_step`)."""
         fn = sinusoid if self.shape == "sinusoid" else square_step
         return fn(self.amplitude, self.frequency_hz, n_samples=n_samples, dt_s=dt_s)
-
-
-@functools.lru_cache(maxsize=None)
-def _sampled(shape: str, n_samples: int):
-    # amplitude, frequency and dt are arguments: as constants XLA would fold the reference at compile time,
-    # with other sin/cos arithmetic than the compiled code's
-    fn = sinusoid if shape == "sinusoid" else square_step
-    return jax.jit(lambda a, f, dt: fn(a, f, n_samples=n_samples, dt_s=dt))
 
 
 STUDY_REFERENCES: dict[str, ReferenceSpec] = {
@@ -259,10 +248,27 @@ def sinusoid(amplitude, frequency_hz, *, n_samples: int = EPISODE_SAMPLES, dt_s:
     _check_dt(dt_s)
     check_range("amplitude", amplitude, 0.0, None)
     _check_frequency("frequency_hz", frequency_hz, dt_s)
+    return _sinusoid(amplitude, frequency_hz, dt_s, n)
+
+
+# The arithmetic of `sinusoid` and `square_step` as one compiled program (inlined where they are traced):
+# called eagerly, each would compile a program per array operation.
+@functools.partial(jax.jit, static_argnums=3)
+def _sinusoid(amplitude, frequency_hz, dt_s, n: int) -> Reference:
     a = _float(amplitude)[..., None]
     w = 2.0 * jnp.pi * _float(frequency_hz)[..., None]
     t = jnp.arange(n, dtype=a.dtype) * _float(dt_s)
     return Reference(value=a * jnp.sin(w * t), rate=a * w * jnp.cos(w * t))
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _square_step(amplitude, frequency_hz, dt_s, n: int) -> Reference:
+    a = _float(amplitude)[..., None]
+    h = _half_period_samples(frequency_hz, dt_s)[..., None]
+    k = jnp.arange(n, dtype=jnp.int32)
+    high = (k // h) % 2 == 1
+    value = jnp.where(high, a, jnp.zeros_like(a))
+    return Reference(value=value, rate=jnp.zeros_like(value))
 
 
 def _half_period_samples(frequency_hz, dt_s):
@@ -300,12 +306,7 @@ def square_step(amplitude, frequency_hz, *, n_samples: int = EPISODE_SAMPLES, dt
     _check_dt(dt_s)
     check_range("amplitude", amplitude, 0.0, None)
     _check_frequency("frequency_hz", frequency_hz, dt_s)
-    a = _float(amplitude)[..., None]
-    h = _half_period_samples(frequency_hz, dt_s)[..., None]
-    k = jnp.arange(n, dtype=jnp.int32)
-    high = (k // h) % 2 == 1
-    value = jnp.where(high, a, jnp.zeros_like(a))
-    return Reference(value=value, rate=jnp.zeros_like(value))
+    return _square_step(amplitude, frequency_hz, dt_s, n)
 
 
 def square_step_onsets(frequency_hz: float, n_samples: int = EPISODE_SAMPLES, dt_s: float = DT_S) -> np.ndarray:

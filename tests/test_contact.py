@@ -85,6 +85,17 @@ def test_loses_contact_on_fast_retraction_and_regains_smoothly():
     assert np.max(np.abs(np.diff(f[n + 75 :]))) < 0.5
 
 
+@pytest.mark.parametrize("law_i", range(len(LAWS)))
+def test_eager_call_is_the_jitted_call_bit_for_bit(law_i):
+    """Called eagerly, `simulate_indentation` runs the program a jitted caller gets (the law's parameters
+    and dt are arguments in both, never constants folded at compile time): the same bits."""
+    d = _random_depth(law_i)
+    eager = contact.simulate_indentation(LAWS[law_i], d, DT)
+    traced = jax.jit(contact.simulate_indentation)(LAWS[law_i], d, DT)
+    np.testing.assert_array_equal(eager.force, traced.force)
+    np.testing.assert_array_equal(eager.surface, traced.surface)
+
+
 def test_shapes_vmap_batches_of_models_and_depths():
     d = jnp.asarray(np.stack([_random_depth(i, 50) for i in range(3)]))
     out = contact.simulate_indentation(LAWS[0], d, DT)
