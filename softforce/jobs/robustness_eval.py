@@ -274,7 +274,7 @@ def make_evaluator(plant, kind: str, references: tuple[str, ...], n_steps: int, 
 @functools.lru_cache(maxsize=None)
 def _program(plant, kind: str, references: tuple[str, ...], n_steps: int, with_ff: bool):
     """`make_evaluator`'s program, ``batch(seed, rows, ctrl, ff, base)``: the nominal cell's plant parameters
-    are its last argument, not constants in it, so one program serves every cell (tests/test_robustness.py)."""
+    are its last argument, not constants in it, so one program serves every cell (tests/test_cells_everywhere.py)."""
     refs = [tr.study_force_reference(*parse_reference(name), n_samples=n_steps) for name in references]
     ref_value = jnp.stack([r.value for r in refs])
     ref_rate = jnp.stack([r.rate for r in refs])

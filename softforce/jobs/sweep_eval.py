@@ -171,7 +171,7 @@ def make_evaluator(cfg, plant=None, plant_params=None, safety: SafetyLimits = Sa
 def _program(plant, controller: str, references: tuple, n_steps: int, seed: int, safety: SafetyLimits, devices: tuple):
     """The jitted sweep of one plant, controller, reference set, horizon, seed and mesh, as ``batch(points, base)``:
     the base plant parameters (the cell) are its last argument, not constants in it, so that one program
-    serves every cell and a changed cell parameter compiles nothing new (tests/test_sweep.py)."""
+    serves every cell and a changed cell parameter compiles nothing new (tests/test_cells_everywhere.py)."""
     refs = [tr.study_force_reference(*parse_reference(name), n_samples=n_steps) for name in references]
     ref_value = jnp.stack([r.value for r in refs])
     ref_rate = jnp.stack([r.rate for r in refs])
