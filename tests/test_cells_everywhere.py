@@ -19,6 +19,7 @@ from softforce import cli
 from softforce import trajectories as tr
 from softforce._cache import compile_stats
 from softforce.cells import DEFAULT_CELL, load_cell
+from softforce.config import load_config
 from softforce.control import PController, PIController, PIParams, PParams
 from softforce.errors import UsageError
 from softforce.jobs import render, render_gl, robustness, sweep, tune
@@ -96,7 +97,7 @@ def test_sweep(tmp_path, cell):
 
     # The sweep's program takes the cell as an argument: the same sweep on another cell compiles nothing
     # new (the program the command just ran) and gets that cell's answer.
-    cfg = sweep.SweepConfig(kp=(KP,), ki=(KI,), references=("sinusoid/old",), n_seeds=1, n_steps=N, cell=_other(cell))
+    cfg = dataclasses.replace(load_config(sweep.SweepConfig, out / "config.json"), cell=_other(cell))
     fn, sharding = sweep_evaluator(cfg)
     rows, _ = ChunkPlan.fixed(cfg.n_points, cfg.chunk_size, multiple=len(jax.devices())).rows(sweep_points(cfg), 0)
     before = compile_stats()

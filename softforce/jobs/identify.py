@@ -309,7 +309,7 @@ def _plot(path: Path, log, cfg: IdentifyConfig, res: IdentifyResult) -> None:
         loops += [Loop(f"trial {j}: log", d0_mm + 1e3 * z[j, :n], fz[j, :n], color=f"C{j}"),
                   Loop(f"trial {j}: fitted {cfg.law}", d0_mm + 1e3 * z[j, :n], pred[j, :n], "dashed", color=f"C{j}")]
     hysteresis(path.with_name("hysteresis.png"), loops,
-                     title=f"{cfg.law} fit, measured vs fitted (depth = preload {d0_mm:.2f} mm, {res.preload_source}, + z)")
+               title=f"{cfg.law} fit, measured vs fitted (depth = preload {d0_mm:.2f} mm, {res.preload_source}, + z)")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
