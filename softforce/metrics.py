@@ -24,6 +24,8 @@ Examples:
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,6 +98,11 @@ def _float(x):
     return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
 
 
+def _array(x):
+    """`x` as one argument of a jitted core (a list or tuple would be a pytree of scalars)."""
+    return np.asarray(x) if isinstance(x, (list, tuple)) else x
+
+
 def force_mse(force_n, reference_n, mask=None, *, axis: int = -1) -> jax.Array:
     """Mean squared force error (N^2), ``mean((reference_n - force_n)^2)`` over `axis`.
 
@@ -120,6 +127,14 @@ def force_mse(force_n, reference_n, mask=None, *, axis: int = -1) -> jax.Array:
         _broadcast_shape(force_n=force_n, reference_n=reference_n)
     else:
         _broadcast_shape(force_n=force_n, reference_n=reference_n, mask=mask)
+        mask = _array(mask)
+    return _force_mse(_array(force_n), _array(reference_n), mask, axis=axis)
+
+
+# The array arithmetic of each metric is one jitted program: called eagerly it compiles once per shape, not once
+# per operation; inside a caller's jit or vmap it inlines as before.
+@functools.partial(jax.jit, static_argnames=("axis",))
+def _force_mse(force_n, reference_n, mask, *, axis):
     e2 = jnp.square(_float(reference_n) - _float(force_n))
     if mask is None:
         return jnp.mean(e2, axis=axis)
@@ -211,8 +226,13 @@ def step_metrics(
             f"force_n and reference_n must be 1-D of the same length (got shapes {f_shape} and "
             f"{r_shape}); use jax.vmap for batches"
         )
-    n_samples = f_shape[0]
-    starts = _check_onsets(onsets, n_samples)
+    starts = _check_onsets(onsets, f_shape[0])
+    return _step_metrics(_array(force_n), _array(reference_n), starts, _array(threshold_n), mode=mode)
+
+
+@functools.partial(jax.jit, static_argnames=("mode",))
+def _step_metrics(force_n, reference_n, starts, threshold_n, *, mode):
+    n_samples = force_n.shape[0]
     e = _float(reference_n) - _float(force_n)
     in_band = jnp.abs(e) < threshold_n
 
@@ -267,6 +287,11 @@ def count_events(flags, *, axis: int = -1, count_initial: bool = True) -> jax.Ar
       >>> int(count_events(flags)), int(count_events(flags, count_initial=False))
       (2, 1)
     """
+    return _count_events(_array(flags), axis=axis, count_initial=count_initial)
+
+
+@functools.partial(jax.jit, static_argnames=("axis", "count_initial"))
+def _count_events(flags, *, axis, count_initial):
     f = jnp.moveaxis(jnp.asarray(flags).astype(bool), axis, -1)
     if f.shape[-1] == 0:
         return jnp.zeros(f.shape[:-1], dtype=jnp.int32)
@@ -318,17 +343,22 @@ def fault_metrics(fault, contact, stopped, *, axis: int = -1) -> FaultMetrics:
       >>> int(m.fault_samples), m.samples_by_fault.tolist(), int(m.contact_losses), int(m.protective_stops)
       (4, [2, 0, 0, 0, 0, 0, 2], 1, 0)
     """
+    _broadcast_shape(fault=fault, contact=contact, stopped=stopped)
+    return _fault_metrics(_array(fault), _array(contact), _array(stopped), axis=axis)
+
+
+@functools.partial(jax.jit, static_argnames=("axis",))
+def _fault_metrics(fault, contact, stopped, *, axis):
     from .sensors import FAULT_KINDS
 
-    _broadcast_shape(fault=fault, contact=contact, stopped=stopped)
     f = jnp.moveaxis(jnp.asarray(fault).astype(jnp.int32), axis, -1)
     bits = jnp.asarray(list(FAULT_KINDS), jnp.int32)
     by_kind = jnp.sum((f[..., None] & bits) != 0, axis=-2, dtype=jnp.int32)
     return FaultMetrics(
         fault_samples=jnp.sum(f != 0, axis=-1, dtype=jnp.int32),
         samples_by_fault=by_kind,
-        contact_losses=count_events(~jnp.asarray(contact, bool), axis=axis, count_initial=False),
-        protective_stops=count_events(stopped, axis=axis),
+        contact_losses=_count_events(~jnp.asarray(contact, bool), axis=axis, count_initial=False),
+        protective_stops=_count_events(stopped, axis=axis, count_initial=True),
     )
 
 
@@ -361,10 +391,17 @@ def score_rollout(trace, status, onsets=(), *, is_step=True, stop_step=None) -> 
       >>> round(float(s["mse"]), 3), int(s["transition_samples"][0]), bool(s["failed"])
       (8.553, 16, False)
     """
-    f, r = trace.force_n, trace.force_ref_n
+    starts = _check_onsets(onsets, _shape(trace.force_n)[-1]) if len(onsets) else np.zeros((0,), np.int32)
+    stop = None if stop_step is None else _array(stop_step)
+    return _score_rollout(_array(trace.force_n), _array(trace.force_ref_n), _array(trace.contact), _array(status),
+                          starts, _array(is_step), stop)
+
+
+@jax.jit
+def _score_rollout(f, r, contact, status, starts, is_step, stop_step):
     nan = jnp.full((), jnp.nan, _float(f).dtype)
-    if len(onsets):
-        sm = step_metrics(f, r, onsets)
+    if starts.shape[0]:
+        sm = _step_metrics(f, r, starts, STEADY_STATE_THRESHOLD_N, mode="first_entry")
         out_step = {
             "transition_samples": jnp.where(is_step, sm.transition_samples, -1).astype(jnp.int32),
             "transition_mean": jnp.where(is_step, sm.transition_mean, nan),
@@ -378,9 +415,9 @@ def score_rollout(trace, status, onsets=(), *, is_step=True, stop_step=None) -> 
                     "settled_steps": minus, "steady_state_samples": minus}
     status = jnp.asarray(status)
     out = {
-        "mse": force_mse(f, r),
+        "mse": _force_mse(f, r, None, axis=-1),
         "max_abs_force_error": jnp.max(jnp.abs(_float(r) - _float(f))),
-        "contact_losses": count_events(~trace.contact, count_initial=False).astype(jnp.int32),
+        "contact_losses": _count_events(~contact, axis=-1, count_initial=False).astype(jnp.int32),
         "failed": status != 0,
         "status": status.astype(jnp.int32),
         **out_step,

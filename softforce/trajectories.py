@@ -491,10 +491,17 @@ def random_sinusoid(
     f_lo, f_hi = _check_pair(
         "frequency_range_hz", frequency_range_hz, 0.0, _nyquist_hz(dt_s), low_inclusive=False, high_inclusive=False
     )
+    return _random_sinusoid(key, a_lo, a_hi, f_lo, f_hi, dt_s, n)
+
+
+# The random families' arithmetic as one compiled program each, as `_sinusoid`; the ranges and dt_s are
+# arguments, not constants, so that XLA folds nothing the eager operations did not.
+@functools.partial(jax.jit, static_argnums=6)
+def _random_sinusoid(key, a_lo, a_hi, f_lo, f_hi, dt_s, n: int) -> Reference:
     k_a, k_f = jax.random.split(key)
     amplitude = jax.random.uniform(k_a, (), minval=_float(a_lo), maxval=_float(a_hi))
     frequency = _log_uniform(k_f, f_lo, f_hi)
-    return sinusoid(amplitude, frequency, n_samples=n, dt_s=dt_s)
+    return _sinusoid(amplitude, frequency, dt_s, n)
 
 
 def multisine(
@@ -540,6 +547,11 @@ def multisine(
     f_lo, f_hi = _check_pair(
         "frequency_range_hz", frequency_range_hz, 0.0, _nyquist_hz(dt_s), low_inclusive=False, high_inclusive=False
     )
+    return _multisine(key, f_lo, f_hi, amplitude, dt_s, m, n)
+
+
+@functools.partial(jax.jit, static_argnums=(5, 6))
+def _multisine(key, f_lo, f_hi, amplitude, dt_s, m: int, n: int) -> Reference:
     k_f, k_p, k_w = jax.random.split(key, 3)
     w = 2.0 * jnp.pi * _log_uniform(k_f, f_lo, f_hi, (m,))[:, None]
     phase = jax.random.uniform(k_p, (m,), maxval=2.0 * jnp.pi)[:, None]
@@ -606,7 +618,14 @@ def random_steps(
     min_hold = max(1, int(round(float(h_lo) / dt)))
     max_hold = max(min_hold, int(round(float(h_hi) / dt)))
     n_segments = n // min_hold + 2  # enough holds to cover the trial (static)
+    ramp = float(rise_time_s) != 0.0
+    return _random_steps(key, l_lo, l_hi, dt, float(rise_time_s) if ramp else 1.0, min_hold, max_hold, n_segments, n,
+                         ramp)
 
+
+@functools.partial(jax.jit, static_argnums=(5, 6, 7, 8, 9))
+def _random_steps(key, l_lo, l_hi, dt, rise, min_hold: int, max_hold: int, n_segments: int, n: int,
+                  ramp: bool) -> Reference:
     k_h, k_l = jax.random.split(key)
     holds = jax.random.randint(k_h, (n_segments,), min_hold, max_hold + 1)
     jumps = jnp.cumsum(holds)  # sample where hold i ends and level i + 1 starts
@@ -615,11 +634,10 @@ def random_steps(
     k = jnp.arange(n, dtype=jumps.dtype)
     seg = jnp.searchsorted(jumps, k, side="right")  # index of the level at sample k
     current = levels[seg]
-    if float(rise_time_s) == 0.0:
+    if not ramp:
         return Reference(value=current, rate=jnp.zeros_like(current))
     previous = levels[jnp.maximum(seg - 1, 0)]
     start = jnp.where(seg > 0, jumps[jnp.maximum(seg - 1, 0)], 0)
-    rise = float(rise_time_s)
     tau = jnp.clip((k - start).astype(current.dtype) * dt / rise, 0.0, 1.0)
     delta = current - previous
     value = previous + delta * 0.5 * (1.0 - jnp.cos(jnp.pi * tau))
