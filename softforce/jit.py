@@ -12,12 +12,13 @@ This module imports JAX only, not MJX: the jobs compile with it whichever plant 
 from __future__ import annotations
 
 import collections
+import functools
 import os
 import threading
 
 import jax
 
-__all__ = ["BoundJit", "CompileAhead", "compile_together", "cpu_compiler_options", "fast_jit"]
+__all__ = ["BoundJit", "CompileAhead", "compile_together", "cpu_compiler_options", "eager_jit", "fast_jit"]
 
 _CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_llvm_disable_expensive_passes": True}
 
@@ -48,6 +49,41 @@ def fast_jit(fn, **kwargs):
       6.0
     """
     return jax.jit(fn, compiler_options=cpu_compiler_options(), **kwargs)
+
+
+class _EagerJit:
+    def __init__(self, fn, jit_kwargs):
+        functools.update_wrapper(self, fn)
+        self.jitted = jax.jit(fn, **jit_kwargs)
+
+    def __call__(self, *args, **kwargs):
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((args, kwargs))):
+            return self.__wrapped__(*args, **kwargs)
+        return self.jitted(*args, **kwargs)
+
+
+def eager_jit(fn=None, **jit_kwargs):
+    """`jax.jit` for eager calls only: a call inside a trace (jit, vmap, grad, scan) runs `fn` as written.
+
+    Called eagerly, a function of many array operations compiles a program per operation and shape
+    (15-30 ms each on a CPU); through `jax.jit` it compiles one per argument shape. Traced calls run
+    `fn` inline, so a caller's program is exactly what it was without the wrapper, bit for bit.
+
+    Args:
+      fn: the function (or use ``@eager_jit(static_argnames=...)`` as a decorator).
+      **jit_kwargs: `jax.jit` arguments for the eager path (``static_argnames``, ...).
+
+    Examples:
+      >>> import jax.numpy as jnp
+      >>> @eager_jit
+      ... def energy(x):
+      ...     return 0.5 * jnp.sum(x * x)
+      >>> float(energy(jnp.arange(3.0))), float(jax.jit(energy)(jnp.arange(3.0)))
+      (2.5, 2.5)
+    """
+    if fn is None:
+        return functools.partial(eager_jit, **jit_kwargs)
+    return _EagerJit(fn, jit_kwargs)
 
 
 class BoundJit:

@@ -24,14 +24,13 @@ Examples:
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
 from .errors import UsageError, check_range
+from .jit import eager_jit
 
 __all__ = [
     "StepMetrics",
@@ -131,9 +130,9 @@ def force_mse(force_n, reference_n, mask=None, *, axis: int = -1) -> jax.Array:
     return _force_mse(_array(force_n), _array(reference_n), mask, axis=axis)
 
 
-# The array arithmetic of each metric is one jitted program: called eagerly it compiles once per shape, not once
-# per operation; inside a caller's jit or vmap it inlines as before.
-@functools.partial(jax.jit, static_argnames=("axis",))
+# The array arithmetic of each metric: called eagerly, one program per shape (not one per operation); traced
+# (a job's jit and vmap), inline as written (`softforce.jit.eager_jit`).
+@eager_jit(static_argnames=("axis",))
 def _force_mse(force_n, reference_n, mask, *, axis):
     e2 = jnp.square(_float(reference_n) - _float(force_n))
     if mask is None:
@@ -230,7 +229,7 @@ def step_metrics(
     return _step_metrics(_array(force_n), _array(reference_n), starts, _array(threshold_n), mode=mode)
 
 
-@functools.partial(jax.jit, static_argnames=("mode",))
+@eager_jit(static_argnames=("mode",))
 def _step_metrics(force_n, reference_n, starts, threshold_n, *, mode):
     n_samples = force_n.shape[0]
     e = _float(reference_n) - _float(force_n)
@@ -290,7 +289,7 @@ def count_events(flags, *, axis: int = -1, count_initial: bool = True) -> jax.Ar
     return _count_events(_array(flags), axis=axis, count_initial=count_initial)
 
 
-@functools.partial(jax.jit, static_argnames=("axis", "count_initial"))
+@eager_jit(static_argnames=("axis", "count_initial"))
 def _count_events(flags, *, axis, count_initial):
     f = jnp.moveaxis(jnp.asarray(flags).astype(bool), axis, -1)
     if f.shape[-1] == 0:
@@ -347,7 +346,7 @@ def fault_metrics(fault, contact, stopped, *, axis: int = -1) -> FaultMetrics:
     return _fault_metrics(_array(fault), _array(contact), _array(stopped), axis=axis)
 
 
-@functools.partial(jax.jit, static_argnames=("axis",))
+@eager_jit(static_argnames=("axis",))
 def _fault_metrics(fault, contact, stopped, *, axis):
     from .sensors import FAULT_KINDS
 
@@ -397,7 +396,7 @@ def score_rollout(trace, status, onsets=(), *, is_step=True, stop_step=None) -> 
                           starts, _array(is_step), stop)
 
 
-@jax.jit
+@eager_jit
 def _score_rollout(f, r, contact, status, starts, is_step, stop_step):
     nan = jnp.full((), jnp.nan, _float(f).dtype)
     if starts.shape[0]:

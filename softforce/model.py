@@ -42,6 +42,7 @@ from flax import nnx, struct
 from . import checkpoint
 from .dataset import FEATURE_NAMES, TARGET_NAME, Scaler
 from .errors import UsageError
+from .jit import eager_jit
 
 __all__ = [
     "MODEL_FILE",
@@ -156,6 +157,7 @@ class NeuralParams:
         )
 
 
+@eager_jit  # called eagerly, one program per input shape; traced (scan, vmap, grad), inline
 def apply(params: NeuralParams, x):
     """Velocity (m/s) predicted from inputs ``x = [force_n, z_prev_m, z_m]`` of shape (..., 3).
 
@@ -179,6 +181,7 @@ def apply(params: NeuralParams, x):
     return h[..., 0] * params.y_scale + params.y_mean
 
 
+@eager_jit
 def feedforward_velocity(params: NeuralParams, force_n, z_prev_m, z_m):
     """The network's feedforward velocity (m/s) for one sample (or broadcastable batches).
 
@@ -268,9 +271,6 @@ class SpongeModel:
         return m
 
 
-_apply_jit = jax.jit(apply)
-
-
 @functools.lru_cache(maxsize=None)
 def _init_module(hidden: tuple[int, ...]):
     """``key -> (graphdef, state)`` of a freshly initialised `SpongeMLP`, the initialisers run as one program."""
@@ -291,7 +291,7 @@ def predict(model: SpongeModel | NeuralParams, X) -> np.ndarray:
         raise UsageError(f"X must have shape (..., 3) with columns {', '.join(FEATURE_NAMES)} (got {X.shape})")
     if not np.all(np.isfinite(X)):
         raise UsageError("X must be finite (found NaN or inf)")
-    return np.asarray(_apply_jit(params, X))
+    return np.asarray(apply(params, X))
 
 
 # --------------------------------------------------------------------------- checkpoints

@@ -45,6 +45,7 @@ from flax import nnx, struct
 
 from .config import check_fields
 from .errors import SoftforceError, UsageError
+from .jit import eager_jit
 from .model import SpongeMLP
 
 __all__ = [
@@ -245,6 +246,11 @@ def shuffle_indices(key, n: int, rounds: int = 4):
     """
     if not 1 <= n < 2**24:
         raise UsageError(f"shuffle_indices supports 1 <= n < 2**24 samples (got {n})")
+    return _shuffle_indices(key, n, rounds)
+
+
+@eager_jit(static_argnums=(1, 2))  # called eagerly, one program, not one per operation
+def _shuffle_indices(key, n: int, rounds: int):
     a = int(np.ceil(np.sqrt(n)))
     b = -(-n // a)
     round_keys = jax.random.bits(key, (rounds,), jnp.uint32)

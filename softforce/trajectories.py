@@ -42,6 +42,7 @@ import numpy as np
 from flax import struct
 
 from .errors import UsageError, check_range
+from .jit import eager_jit
 
 __all__ = [
     "DT_S",
@@ -494,9 +495,9 @@ def random_sinusoid(
     return _random_sinusoid(key, a_lo, a_hi, f_lo, f_hi, dt_s, n)
 
 
-# The random families' arithmetic as one compiled program each, as `_sinusoid`; the ranges and dt_s are
-# arguments, not constants, so that XLA folds nothing the eager operations did not.
-@functools.partial(jax.jit, static_argnums=6)
+# The random families' arithmetic: called eagerly, one program each (the ranges and dt_s arguments, not
+# constants, so that XLA folds nothing the eager operations did not); traced (collect), inline as written.
+@eager_jit(static_argnums=6)
 def _random_sinusoid(key, a_lo, a_hi, f_lo, f_hi, dt_s, n: int) -> Reference:
     k_a, k_f = jax.random.split(key)
     amplitude = jax.random.uniform(k_a, (), minval=_float(a_lo), maxval=_float(a_hi))
@@ -550,7 +551,7 @@ def multisine(
     return _multisine(key, f_lo, f_hi, amplitude, dt_s, m, n)
 
 
-@functools.partial(jax.jit, static_argnums=(5, 6))
+@eager_jit(static_argnums=(5, 6))
 def _multisine(key, f_lo, f_hi, amplitude, dt_s, m: int, n: int) -> Reference:
     k_f, k_p, k_w = jax.random.split(key, 3)
     w = 2.0 * jnp.pi * _log_uniform(k_f, f_lo, f_hi, (m,))[:, None]
@@ -623,7 +624,7 @@ def random_steps(
                          ramp)
 
 
-@functools.partial(jax.jit, static_argnums=(5, 6, 7, 8, 9))
+@eager_jit(static_argnums=(5, 6, 7, 8, 9))
 def _random_steps(key, l_lo, l_hi, dt, rise, min_hold: int, max_hold: int, n_segments: int, n: int,
                   ramp: bool) -> Reference:
     k_h, k_l = jax.random.split(key)
