@@ -18,25 +18,39 @@ REF = tr.sinusoid(3.0, 0.25, n_samples=N)
 
 @jax.jit
 def _pi(kp, ki, key):
+    """One PI rollout; pass the gains as Python floats (`float(kp[1])`) so that every call shares one program."""
     return rollout(PLANT, PARAMS, PIController(), PIParams(kp, ki), key, force_ref=REF)
+
+
+@jax.jit
+def _pi_vmapped(pp, gains, keys, refs):
+    """jax.vmap of `rollout` over plant parameters, gains, keys and references: one program for
+    `test_batch_invariance` and `test_rollout_batch_equals_vmapped_rollout` (3 environments each)."""
+    return jax.vmap(lambda p, c, k, r: rollout(PLANT, p, PIController(), c, k, force_ref=r))(pp, gains, keys, refs)
+
+
+def _stack(*trees):
+    """The trees stacked leaf by leaf on a new first axis, in numpy (no eager jnp programs)."""
+    return jax.tree_util.tree_map(lambda *x: np.stack([np.asarray(v) for v in x]), *trees)
 
 
 def test_pi_tracks_and_is_deterministic():
     a = _pi(3e-3, 3e-2, jax.random.key(1))
     b = _pi(3e-3, 3e-2, jax.random.key(1))
     np.testing.assert_array_equal(a.trace.force_n, b.trace.force_n)
-    e = a.trace.force_ref_n - a.trace.force_n
-    assert float(jnp.mean(e[100:] ** 2)) < 0.5
+    e = np.asarray(a.trace.force_ref_n) - np.asarray(a.trace.force_n)
+    assert float(np.mean(e[100:] ** 2)) < 0.5
     assert int(a.status) == 0 and int(a.stop_step) == -1
 
 
 def test_batch_invariance():
-    kp = jnp.array([5e-4, 1e-3, 2e-3])
+    kp = np.float32([5e-4, 1e-3, 2e-3])
     keys = jax.random.split(jax.random.key(0), 3)
-    batch = jax.jit(jax.vmap(lambda kp, k: rollout(PLANT, PARAMS, PIController(), PIParams(kp, 1e-2), k, force_ref=REF)))(kp, keys)
-    single = _pi(kp[1], 1e-2, keys[1])
-    np.testing.assert_allclose(batch.trace.force_n[1], single.trace.force_n, atol=1e-6)
-    np.testing.assert_allclose(batch.trace.z_m[1], single.trace.z_m, atol=1e-9)
+    # Only kp and the key differ between the environments.
+    batch = _pi_vmapped(_stack(PARAMS, PARAMS, PARAMS), PIParams(kp, np.full(3, 1e-2, np.float32)), keys, _stack(REF, REF, REF))
+    single = _pi(float(kp[1]), 1e-2, keys[1])
+    np.testing.assert_allclose(np.asarray(batch.trace.force_n)[1], single.trace.force_n, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(batch.trace.z_m)[1], single.trace.z_m, atol=1e-9)
 
 
 def test_velocity_clamp_and_protective_stop():
@@ -71,12 +85,14 @@ def test_nan_is_flagged_with_first_step_not_propagated():
 
 
 def test_trials_back_to_back_carry_sponge_memory():
-    refs = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), tr.study_force_reference("step", "old", n_samples=600))
+    ref = tr.study_force_reference("step", "old", n_samples=600)
+    refs = _stack(ref, ref)
     out = jax.jit(lambda k: rollout_trials(PLANT, PARAMS, PIController(), PIParams(1e-3, 1e-2), k, force_refs=refs))(jax.random.key(0))
     assert out.trace.force_n.shape == (2, 600)
     # The second trial starts from the first one's end, re-zeroed: measured z near 0 but true depth carried over.
-    assert abs(float(out.trace.z_m[1, 0])) < 1e-3
-    assert float(out.trace.depth_m[1, 0]) == pytest.approx(float(out.trace.depth_m[0, -1]), abs=1e-4)
+    z, depth = np.asarray(out.trace.z_m), np.asarray(out.trace.depth_m)
+    assert abs(float(z[1, 0])) < 1e-3
+    assert float(depth[1, 0]) == pytest.approx(float(depth[0, -1]), abs=1e-4)
 
 
 def _close(a, b, rtol=1e-5, atol=1e-6):
@@ -93,18 +109,18 @@ def test_rollout_batch_equals_vmapped_rollout():
     from softforce.rollout import batch_axes, rollout_batch
 
     keys = jax.random.split(jax.random.key(4), 3)
-    gains = PIParams(jnp.array([5e-4, 1e-3, 2e-3]), jnp.array([1e-2, 3e-2, 1e-3]))
+    gains = PIParams(np.float32([5e-4, 1e-3, 2e-3]), np.float32([1e-2, 3e-2, 1e-3]))
     pp = jax.tree_util.tree_map(
-        lambda a: jnp.stack([a, a * 1.2, a * 0.8]) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else jnp.stack([a] * 3), PARAMS)
-    refs = jax.tree_util.tree_map(lambda a: jnp.stack([a, 2 * a, -a]), REF)
-    ref_of = jax.vmap(lambda p, c, k, r: rollout(PLANT, p, PIController(), c, k, force_ref=r))
-    want = jax.jit(ref_of)(pp, gains, keys, refs)
+        lambda a: np.stack([a, a * 1.2, a * 0.8]) if np.issubdtype(np.asarray(a).dtype, np.floating) else np.stack([a] * 3),
+        jax.device_get(PARAMS))
+    refs = jax.tree_util.tree_map(lambda a: np.stack([a, 2 * a, -a]), jax.device_get(REF))
+    want = _pi_vmapped(pp, gains, keys, refs)
     got = jax.jit(lambda p, c, k, r: rollout_batch(PLANT, p, PIController(), c, k, in_axes=(0, 0), force_ref=r))(pp, gains, keys, refs)
     _close(want, got)
     assert got.trace.force_n.shape == (3, N) and got.status.shape == (3,)
     shared = jax.jit(lambda c, k: rollout_batch(PLANT, PARAMS, PIController(), c, k, in_axes=(None, batch_axes(c, "kp_mps_per_n")),
                                                 force_ref=REF))(PIParams(gains.kp_mps_per_n, 1e-2), keys)
-    _close(shared.trace.force_n[1], _pi(gains.kp_mps_per_n[1], 1e-2, keys[1]).trace.force_n)
+    _close(np.asarray(shared.trace.force_n)[1], _pi(float(gains.kp_mps_per_n[1]), 1e-2, keys[1]).trace.force_n)
 
 
 def test_rollout_trials_batch_equals_vmapped_rollout_trials():
@@ -112,18 +128,18 @@ def test_rollout_trials_batch_equals_vmapped_rollout_trials():
     from softforce.rollout import batch_axes, rollout_trials_batch
 
     ctrl = ActorCriticController()
-    params = ActorCriticParams(actor_lr=jnp.array([1e-9, 1e-8]), critic_lr=jnp.array([1e-4, 1e-5]))
+    params = ActorCriticParams(actor_lr=np.float32([1e-9, 1e-8]), critic_lr=np.float32([1e-4, 1e-5]))
     ax = batch_axes(params, "actor_lr", "critic_lr")
-    refs = jax.tree_util.tree_map(lambda x: jnp.stack([x[:300], x[:300]]), REF)
+    refs = jax.tree_util.tree_map(lambda x: np.stack([x[:300], x[:300]]), jax.device_get(REF))
     keys = jax.random.split(jax.random.key(2), 2)
     want = jax.jit(jax.vmap(lambda c, k: rollout_trials(PLANT, PARAMS, ctrl, c, k, force_refs=refs), in_axes=(ax, 0)))(params, keys)
     got = jax.jit(lambda c, k: rollout_trials_batch(PLANT, PARAMS, ctrl, c, k, in_axes=(None, ax), force_refs=refs))(params, keys)
     _close(want, got, rtol=1e-4)
     assert got.trace.force_n.shape == (2, 2, 300) and got.status.shape == (2, 2)
-    per_env = jax.tree_util.tree_map(lambda x: jnp.stack([x, 0.5 * x]), refs)
+    per_env = jax.tree_util.tree_map(lambda x: np.stack([x, 0.5 * x]), refs)
     got2 = jax.jit(lambda c, k: rollout_trials_batch(PLANT, PARAMS, ctrl, c, k, in_axes=(None, ax), force_refs=per_env))(params, keys)
-    _close(got.trace.force_n[0], got2.trace.force_n[0], rtol=1e-4)
-    assert not np.allclose(got.trace.force_ref_n[1], got2.trace.force_ref_n[1])
+    _close(np.asarray(got.trace.force_n)[0], np.asarray(got2.trace.force_n)[0], rtol=1e-4)
+    assert not np.allclose(np.asarray(got.trace.force_ref_n)[1], np.asarray(got2.trace.force_ref_n)[1])
 
 
 def test_batch_axes_names_a_wrong_field():
