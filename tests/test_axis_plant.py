@@ -1,7 +1,8 @@
 """The axis plant: equilibrium at reset, latency, vmapped domain randomisation, bad parameters (faults: test_faults.py)."""
 
+import functools
+
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -16,18 +17,21 @@ PLANT = AxisPlant()
 IDEAL = PLANT.default_params().replace(sensor=SensorParams.ideal())
 
 
-@jax.jit
-def _constant_command(params, key, v_mps):
-    """200 samples of a constant commanded speed (m/s) from reset: one compilation for every test here."""
+@functools.partial(jax.jit, static_argnums=0)
+def _constant_command(plant, params, key, v_mps):
+    """200 samples of a constant commanded speed (m/s) from reset: one compilation for every test here.
+
+    The plant is a static argument: an equal plant reuses the program
+    (`test_plants_with_the_same_settings_are_equal_and_share_compiled_programs`)."""
     def body(s, _):
-        s, o = PLANT.step(params, s, v_mps)
+        s, o = plant.step(params, s, v_mps)
         return s, o
 
-    return jax.lax.scan(body, PLANT.reset(params, key), None, length=200)[1]
+    return jax.lax.scan(body, plant.reset(params, key), None, length=200)[1]
 
 
 def test_reset_is_static_equilibrium():
-    obs = _constant_command(IDEAL, jax.random.key(0), 0.0)
+    obs = _constant_command(PLANT, IDEAL, jax.random.key(0), 0.0)
     assert np.max(np.abs(np.asarray(obs.z_m))) < 1e-6
     assert np.max(np.abs(np.asarray(obs.force_n))) < 0.05
     assert np.all(np.asarray(obs.contact))
@@ -35,19 +39,19 @@ def test_reset_is_static_equilibrium():
 
 def test_latency_delays_response():
     def first_move(latency):
-        zs = np.asarray(_constant_command(IDEAL.replace(latency_steps=latency), jax.random.key(0), 0.01).z_m[:8])
+        zs = np.asarray(_constant_command(PLANT, IDEAL.replace(latency_steps=latency), jax.random.key(0), 0.01).z_m)[:8]
         return int(np.argmax(np.abs(zs) > 1e-6))
 
     assert first_move(4) - first_move(0) == 4
 
 
 def test_vmap_over_sponges_matches_single():
-    scales = jnp.array([0.5, 1.0, 1.5])
     c = IDEAL.contact
-    batch = jax.vmap(lambda s: IDEAL.replace(contact=c.replace(k_eq_n_per_m=c.k_eq_n_per_m * s)))(scales)
+    sponges = [jax.device_get(IDEAL.replace(contact=c.replace(k_eq_n_per_m=c.k_eq_n_per_m * s))) for s in (0.5, 1.0, 1.5)]
+    batch = jax.tree_util.tree_map(lambda *x: np.stack(x), *sponges)  # every leaf batched, built in numpy
     ref = tr.sinusoid(3.0, 0.25, n_samples=300)
     f = jax.vmap(lambda p: rollout(PLANT, p, PIController(), PIParams(1e-3, 1e-2), jax.random.key(0), force_ref=ref).trace.force_n)
-    out = jax.jit(f)(batch)
+    out = np.asarray(jax.jit(f)(batch))
     single = jax.jit(lambda p: rollout(PLANT, p, PIController(), PIParams(1e-3, 1e-2), jax.random.key(0), force_ref=ref).trace.force_n)(IDEAL)
     np.testing.assert_allclose(out[1], single, atol=1e-6)
     assert not np.allclose(out[0], out[2])
@@ -77,10 +81,9 @@ def test_plants_with_the_same_settings_are_equal_and_share_compiled_programs():
 
     assert AxisPlant() == PLANT and hash(AxisPlant()) == hash(PLANT) and {PLANT: 1}[AxisPlant()] == 1
     assert Tuned(1.0) != Tuned(1.0) and Tuned(1.0) != PLANT
-    step = jax.jit(lambda plant, params, s: plant.step(params, s, 0.0)[1].force_n, static_argnums=0)
-    s0 = PLANT.reset(IDEAL, jax.random.key(0))
-    first = step(PLANT, IDEAL, s0)
+    key = jax.random.key(0)
+    first = _constant_command(PLANT, IDEAL, key, 0.0)  # compiled here or by an earlier test of this file
     before = compile_stats()
-    again = step(AxisPlant(), IDEAL, s0)
+    again = _constant_command(AxisPlant(), IDEAL, key, 0.0)
     assert (compile_stats() - before).programs == 0
-    assert float(again) == float(first)
+    np.testing.assert_array_equal(again.force_n, first.force_n)
