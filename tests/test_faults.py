@@ -64,13 +64,15 @@ def _cells(at, loss):
             loss_step=at if faults.loss_step >= 0 else -1, loss_samples=loss,
         ))
     cells.append(FaultParams())
-    return jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *cells)
+    return jax.tree_util.tree_map(lambda *x: np.stack([np.asarray(v) for v in x]), *cells)  # numpy: no eager programs
 
 
 def _with_nan(ref: tr.Reference, nan_at: int) -> tr.Reference:
     """The reference of every cell, the last one's turning NaN at `nan_at`."""
-    value = jnp.stack([ref.value] * NAN_CELL + [ref.value.at[nan_at:].set(jnp.nan)])
-    return tr.Reference(value=value, rate=jnp.stack([ref.rate] * (NAN_CELL + 1)))
+    value, rate = np.asarray(ref.value), np.asarray(ref.rate)
+    bad = value.copy()
+    bad[nan_at:] = np.nan
+    return tr.Reference(value=np.stack([value] * NAN_CELL + [bad]), rate=np.stack([rate] * (NAN_CELL + 1)))
 
 
 def _feedforward_params():
@@ -246,21 +248,23 @@ def test_collected_logs_flag_faults_and_real_logs_stay_valid(tmp_path):
     from softforce.jobs.collect import CollectConfig, collect, write_collected
     from softforce.logs import read_log, write_log
 
-    cfg = CollectConfig(n_trials=2, n_samples=300)
+    # The faults are an argument of the collection's program, not constants in it: this is the program of
+    # the softforce.jobs.collect docstring's and tests/test_feedforward_filter.py's collections (2 x 400).
+    cfg = CollectConfig(n_trials=2, n_samples=400)
     faults = FaultParams(force_dropout_prob=0.1, loss_step=100, loss_samples=30)
     logs = collect(cfg, faults=faults)
     path = write_collected(tmp_path, logs, cfg)
     log = read_log(path)
-    assert log.fault is not None and log.fault.shape == (600,)
+    assert log.fault is not None and log.fault.shape == (800,)
     np.testing.assert_array_equal(log.fault, logs["fault"].reshape(-1))
-    per_trial = log.fault.reshape(2, 300)
+    per_trial = log.fault.reshape(2, 400)
     for f in per_trial:
         assert np.all((f & ~(FAULT_FORCE_DROPOUT | FAULT_CONTACT_LOSS)) == 0)
         assert np.flatnonzero(f & FAULT_CONTACT_LOSS).tolist() == list(range(101, 131))
         assert (f & FAULT_FORCE_DROPOUT).any()
     assert log.meta["faults"]["loss_step"] == 100
     # A real log has no fault column: still valid, fault None; a bad flag is refused naming the row.
-    write_log(tmp_path / "real.csv", log.t[:300], log.z[:300], log.fz[:300], log.vz_cmd[:300])
+    write_log(tmp_path / "real.csv", log.t[:400], log.z[:400], log.fz[:400], log.vz_cmd[:400])
     assert read_log(tmp_path / "real.csv").fault is None
     text = (tmp_path / "real.csv").read_text().splitlines()
     bad = [text[0] + ",fault"] + [line + (",-1" if i == 4 else ",0") for i, line in enumerate(text[1:], start=1)]
