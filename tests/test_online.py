@@ -42,6 +42,7 @@ def test_actor_critic_learning_switch():
 
 import json  # noqa: E402
 import os  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 
@@ -148,6 +149,12 @@ def _pi_saved(path):
     return save_controller(path, ctrl)
 
 
+@pytest.fixture(scope="module")
+def pi_saved(tmp_path_factory):
+    """A saved PI controller, built once (its step compiles once): each damage test breaks a copy of it."""
+    return _pi_saved(tmp_path_factory.mktemp("pi") / "pi")
+
+
 def _header(d):
     return json.loads((d / CONTROLLER_FILE).read_bytes().split(b"\n", 1)[0])
 
@@ -176,7 +183,7 @@ def _old_format(d):
 
 
 @pytest.mark.parametrize("damage, match", [
-    (lambda d: __import__("shutil").rmtree(d), "does not exist"),
+    (lambda d: shutil.rmtree(d), "does not exist"),
     (lambda d: (d / CONTROLLER_FILE).unlink(), "controller.ckpt is missing"),
     (lambda d: (d / CONTROLLER_FILE).write_text("{not json"), "is not a softforce checkpoint"),
     (lambda d: _edit(d, {"format_version": 3}), r"format_version 3, .*this softforce .* reads format_version 2\) is of a newer"),
@@ -189,8 +196,8 @@ def _old_format(d):
     (lambda d: _resave(d, state={"integral": np.zeros(())}), "holds a tree of another structure at state"),
     (_old_format, r"previous format \(controller.json \+ controller.npz, format_version 1\).*save it again"),
 ])
-def test_load_refuses_damaged_folders(tmp_path, damage, match):
-    d = _pi_saved(tmp_path / "pi")
+def test_load_refuses_damaged_folders(tmp_path, pi_saved, damage, match):
+    d = shutil.copytree(pi_saved, tmp_path / "pi")
     damage(d)
     with pytest.raises(UsageError, match=match) as e:
         load_controller(d)
