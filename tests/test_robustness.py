@@ -122,11 +122,16 @@ def test_frozen_actor_critic_equals_zero_learning_rates(run):
     # the frozen curve's nominal point against a direct rollout from the trained weights
     plant, ctrl = AxisPlant(), ActorCriticController()
     params = ac_params(None, hyper).replace(learn=0.0)
-    key = jax.random.fold_in(jax.random.key(0), 1)
-    state = ctrl.init(params.replace(actor_w=w["actor_w"][1], critic_w=w["critic_w"][1]), jax.random.fold_in(key, 2))
-    state = state.replace(samples=w["samples"][1])
     ref = tr.study_force_reference("sinusoid", "old", n_samples=N)
-    res = jax.jit(lambda: rollout(plant, plant.default_params(), ctrl, params, key, force_ref=ref, ctrl_state=state))()
+
+    @jax.jit
+    def direct():  # the key and the initial state inside the program too: no eager programs
+        key = jax.random.fold_in(jax.random.key(0), 1)
+        state = ctrl.init(params.replace(actor_w=w["actor_w"][1], critic_w=w["critic_w"][1]), jax.random.fold_in(key, 2))
+        state = state.replace(samples=w["samples"][1])
+        return rollout(plant, plant.default_params(), ctrl, params, key, force_ref=ref, ctrl_state=state)
+
+    res = direct()
     i = [j for j in _rows(cols, "AC-frozen", "stiffness", 1.0) if cols["seed"][j] == 1][0]
     e = np.asarray(res.trace.force_ref_n) - np.asarray(res.trace.force_n)
     np.testing.assert_allclose(cols["mse"][i], np.mean(e**2), rtol=1e-4)
