@@ -85,9 +85,8 @@ class SimulatedRobot:
             params = load_cell(cell).plant_params(self.plant.default_params())
         self.params = params if params is not None else self.plant.default_params()
         self.plant.validate(self.params)
-        self._step = _jitted_step(self.plant)
-        k_plant, _ = jax.random.split(jax.random.key(seed))
-        self.state = self.plant.reset(self.params, k_plant)
+        reset, self._step = _jitted(self.plant)
+        self.state = reset(self.params, jax.random.key(seed))
         self._force, self._z = 0.0, 0.0
         self.realtime = realtime
         self._next = None
@@ -115,15 +114,19 @@ def _default_plant() -> AxisPlant:
     return AxisPlant()
 
 
-_JITTED_STEPS: "weakref.WeakKeyDictionary[Plant, object]" = weakref.WeakKeyDictionary()
+_JITTED: "weakref.WeakKeyDictionary[Plant, tuple]" = weakref.WeakKeyDictionary()
 
 
-def _jitted_step(plant: Plant):
-    """One compiled ``plant.step`` per plant object, shared by the robots built on it."""
+def _jitted(plant: Plant):
+    """One compiled reset (from the robot's seed key) and ``plant.step`` per plant object, shared by its robots."""
     try:
-        return _JITTED_STEPS[plant]
+        return _JITTED[plant]
     except KeyError:
-        return _JITTED_STEPS.setdefault(plant, jax.jit(plant.step))
+        def reset(params, key):
+            k_plant, _ = jax.random.split(key)
+            return plant.reset(params, k_plant)
+
+        return _JITTED.setdefault(plant, (jax.jit(reset), jax.jit(plant.step)))
 
 
 class RTDERobot:
