@@ -35,22 +35,26 @@ from softforce.sensors import SensorParams
 
 # ------------------------------------------------------------------------------------------ replay
 
+# Each replay one program (as the fit runs it), not one per operation.
+_replay = jax.jit(replay, static_argnames=("carry", "rest_steps"))
+_replay_plant = jax.jit(replay_plant, static_argnums=0, static_argnames=("carry", "rest_steps"))
+
 
 def test_replay_is_the_plant_step_to_the_last_bit():
     """The fit's replay against `Plant.reset`/`new_trial`/`step` with ideal sensors, both trial starts."""
     cell = random_cell(11)
     with jax.enable_x64(True):
         pp = cell.plant_params().replace(sensor=SensorParams.ideal())
-        v = jnp.asarray(np.cumsum(np.random.default_rng(0).normal(0.0, 2e-4, (3, 300)), axis=1))  # m/s
-        p_theta = params_of(jnp.asarray(theta_of(cell)), pp)
+        v = np.cumsum(np.random.default_rng(0).normal(0.0, 2e-4, (3, 300)), axis=1)  # m/s
+        p_theta = jax.jit(params_of)(jnp.asarray(theta_of(cell)), pp)
         for carry in (False, True):
-            f, z = replay(p_theta, v, cell.latency_steps, carry=carry, rest_steps=40)
-            f_ref, z_ref = replay_plant(AxisPlant(), pp, v, carry=carry, rest_steps=40)
-            assert float(jnp.abs(f - f_ref).max()) < 1e-9 * max(1.0, float(jnp.abs(f_ref).max()))
-            assert float(jnp.abs(z - z_ref).max()) < 1e-15
-            assert float(jnp.abs(f_ref).max()) > 1.0  # the commands press: the comparison has something to compare
-        f_relaxed, _ = replay(p_theta, v, cell.latency_steps)
-        assert float(jnp.abs(f_relaxed - f).max()) > 1e-3  # carrying the sponge's memory over changes trials 2 and 3
+            f, z = (np.asarray(a) for a in _replay(p_theta, v, cell.latency_steps, carry=carry, rest_steps=40))
+            f_ref, z_ref = (np.asarray(a) for a in _replay_plant(AxisPlant(), pp, v, carry=carry, rest_steps=40))
+            assert np.abs(f - f_ref).max() < 1e-9 * max(1.0, np.abs(f_ref).max())
+            assert np.abs(z - z_ref).max() < 1e-15
+            assert np.abs(f_ref).max() > 1.0  # the commands press: the comparison has something to compare
+        f_relaxed = np.asarray(_replay(p_theta, v, cell.latency_steps)[0])
+        assert np.abs(f_relaxed - f).max() > 1e-3  # carrying the sponge's memory over changes trials 2 and 3
 
 
 def test_replay_reproduces_a_closed_loop_multi_trial_rollout():
@@ -58,11 +62,13 @@ def test_replay_reproduces_a_closed_loop_multi_trial_rollout():
     cell = load_cell("study")
     pp = cell.plant_params().replace(sensor=SensorParams.ideal())
     ref = tr.study_force_reference("sinusoid", "old")
-    refs = jax.tree_util.tree_map(lambda x: jnp.stack([x[:600]] * 3), ref)
-    out = rollout_trials(AxisPlant(), pp, PIController(), PIParams(5e-4, 5e-3), jax.random.key(1), force_refs=refs, rest_s=0.4)
-    f, z = replay(pp, out.trace.v_cmd_mps, cell.latency_steps, carry=True, rest_steps=50)
-    np.testing.assert_allclose(np.asarray(f), np.asarray(out.trace.force_n), atol=1e-4)
-    np.testing.assert_allclose(np.asarray(z), np.asarray(out.trace.z_m), atol=1e-8)
+    refs = jax.tree_util.tree_map(lambda x: np.stack([np.asarray(x)[:600]] * 3), ref)
+    run = jax.jit(lambda refs: rollout_trials(AxisPlant(), pp, PIController(), PIParams(5e-4, 5e-3), jax.random.key(1),
+                                              force_refs=refs, rest_s=0.4).trace)
+    trace = run(refs)
+    f, z = _replay(pp, trace.v_cmd_mps, cell.latency_steps, carry=True, rest_steps=50)
+    np.testing.assert_allclose(np.asarray(f), np.asarray(trace.force_n), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(z), np.asarray(trace.z_m), atol=1e-8)
 
 
 # ------------------------------------------------------------------------------------------ the fit

@@ -91,14 +91,15 @@ def test_every_leaf_type_round_trips_exactly(tmp_path):
 def test_training_state_round_trips_and_trains_on_identically(tmp_path):
     """An nnx/optax TrainState with its PRNG key: restored, the next epochs are bitwise those of the original."""
     trainer = make_trainer(TrainConfig(batch_size=8, hidden=(4,)), 32)
-    X = jax.random.normal(jax.random.key(1), (32, 3))
+    run = jax.jit(trainer.run, static_argnums=5)  # one program, as softforce train runs it
+    X = np.random.default_rng(1).normal(size=(32, 3)).astype(np.float32)
     y = X[:, 0] * 0.5
-    state, _ = jax.jit(trainer.run, static_argnums=5)(trainer.init(jax.random.key(0)), X, y, X, y, 2)
+    state, _ = run(trainer.init(jax.random.key(0)), X, y, X, y, 2)
     checkpoint.save(tmp_path / "s.ckpt", state, kind="train_state")
     back = checkpoint.load(tmp_path / "s.ckpt", kind="train_state").restore(trainer.init(jax.random.key(9)))
     _same(back, state)
-    a, ha = trainer.run(state, X, y, X, y, 2)
-    b, hb = trainer.run(back, X, y, X, y, 2)
+    a, ha = run(state, X, y, X, y, 2)
+    b, hb = run(back, X, y, X, y, 2)
     _same(a, b)
     _same(ha, hb)
 

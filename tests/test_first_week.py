@@ -22,7 +22,8 @@ from softforce.jobs.runner import Stages, check_run_folder
 from softforce.jobs.synthetic import synthetic_log
 from softforce.logs import LogConventions, read_log, write_log
 
-TRAIN = ["--hidden", "8,8", "--batch-size", "32", "--no-progress", "--no-plots", "--keep-worse"]
+# One epoch per jitted chunk: a training run of any length here builds the one chunk program (per log and learning rate).
+TRAIN = ["--hidden", "8,8", "--batch-size", "32", "--chunk-epochs", "1", "--no-progress", "--no-plots", "--keep-worse"]
 IDENTIFY = ["--law", "kelvin_voigt", "--adam-steps", "2", "--lbfgs-steps", "2", "--preload-depth", "0.006"]
 
 
@@ -42,10 +43,12 @@ def _error_line(err: str) -> str:
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory):
-    """Two small synthetic logs (different seeds) in the schema's units."""
+    """Two small logs in the schema's units: a synthetic one, and the same with 1 % more force (other data of
+    the same shape and velocity scale, so training on either builds the same program)."""
     d = tmp_path_factory.mktemp("logs")
-    synthetic_log(n_trials=2, n_samples=400, seed=1).write(d / "a.csv")
-    synthetic_log(n_trials=2, n_samples=400, seed=2).write(d / "b.csv")
+    log = synthetic_log(n_trials=2, n_samples=400, seed=1)
+    log.write(d / "a.csv")
+    _write(d / "b.csv", log, fz=1.01 * log.fz)
     return d / "a.csv", d / "b.csv"
 
 
@@ -246,7 +249,7 @@ def test_a_tension_positive_force_is_refused_and_flipped_with_force_sign(tmp_pat
 def test_a_base_frame_z_is_refused_by_identify_and_flipped_with_z_sign(tmp_path, capsys):
     from softforce.contact import default_sponge
 
-    si = simulated_log(default_sponge(), n_trials=2, n_samples=600, seed=0)
+    si = simulated_log(default_sponge(), n_trials=2, n_samples=400, seed=0)  # the shape of logs[0]: the same programs
     base = _write(tmp_path / "base.csv", si, z=-si.z, vz_cmd=-si.vz_cmd)
     rc, _, err = _run(capsys, "identify", "--data", base, "--out", tmp_path / "fit", *IDENTIFY)
     line = _error_line(err)
@@ -334,7 +337,7 @@ def test_collect_on_a_full_disk_leaves_no_orphan_sidecar(tmp_path, capsys):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/fd")
 def test_write_log_replaces_the_log_and_its_sidecar_together_or_not_at_all(tmp_path):
-    log = synthetic_log(n_trials=1, n_samples=100, seed=0)
+    log = synthetic_log(n_trials=2, n_samples=400, seed=1)  # the logs fixture's: no new program
     path = tmp_path / "run.csv"
     with _full_disk_for(r"/\.run\.csv\.(?!json)"), pytest.raises(OSError):
         log.write(path)
@@ -454,7 +457,7 @@ def test_reproduce_redoes_a_truncated_stage_and_truncated_traces(tmp_path, capsy
 
 
 def test_time_going_backwards_is_reported_in_plain_numbers(tmp_path):
-    log = synthetic_log(n_trials=1, n_samples=400, seed=0)
+    log = synthetic_log(n_trials=2, n_samples=400, seed=1)  # the logs fixture's: no new program
     t = log.t.copy()
     t[301] = 2.3  # after t[300] = 2.4 s
     with pytest.raises(UsageError) as e:
@@ -498,9 +501,10 @@ def test_rollout_takes_a_force_reference_as_a_plain_array(tmp_path):
     ref = tr.study_force_reference("step", "old", n_samples=200)
     run = jax.jit(lambda r: rollout(plant, plant.default_params(), ctrl, gains, key, force_ref=r).trace.force_n)
     np.testing.assert_array_equal(run(ref.value), run(ref))  # the rate of a force reference is not used
-    batch = rollout_batch(plant, plant.default_params(), ctrl, gains, jax.random.split(key, 2),
-                          force_ref=np.stack([np.asarray(ref.value)] * 2))
-    assert batch.trace.force_n.shape == (2, 200)
+    # jitted: one program, not one per operation; the array stays a numpy array (a constant) for rollout_batch
+    batch = jax.jit(lambda: rollout_batch(plant, plant.default_params(), ctrl, gains, jax.random.split(key, 2),
+                                          force_ref=np.stack([np.asarray(ref.value)] * 2)).trace.force_n)()
+    assert batch.shape == (2, 200)
     with pytest.raises(UsageError, match=r"force_ref as an array must have shape \(T,\) \(samples, at least 2\), got shape "
                                          r"\(2, 200\)"):
         rollout(plant, plant.default_params(), ctrl, gains, key, force_ref=np.zeros((2, 200)))
@@ -511,12 +515,13 @@ def test_rollout_takes_a_force_reference_as_a_plain_array(tmp_path):
 def test_identify_starts_from_a_given_guess(tmp_path, capsys):
     from softforce.contact import KelvinVoigt
 
-    log = simulated_log(KelvinVoigt(), n_trials=1, n_samples=600, seed=0)
+    log = simulated_log(KelvinVoigt(), n_trials=2, n_samples=400, seed=0)  # the shape of logs[0]: the same programs
     data = _write(tmp_path / "kv.csv", log)
-    common = ["identify", "--data", data, "--law", "kelvin_voigt", "--preload-depth", "0.006", "--lbfgs-steps", "0"]
-    assert _run(capsys, *common, "--out", tmp_path / "a", "--adam-steps", "30")[0] == 0
+    common = ["identify", "--data", data, *IDENTIFY]
+    assert _run(capsys, *common, "--out", tmp_path / "a")[0] == 0
     first = json.loads((tmp_path / "a" / "report.json").read_text())
-    assert _run(capsys, *common, "--out", tmp_path / "b", "--adam-steps", "1", "--init", tmp_path / "a" / "params.json")[0] == 0
+    assert first["rmse_fit_n"] < first["initial_rmse_fit_n"]  # the fit moved: the default start would not match
+    assert _run(capsys, *common, "--out", tmp_path / "b", "--init", tmp_path / "a" / "params.json")[0] == 0
     again = json.loads((tmp_path / "b" / "report.json").read_text())
     np.testing.assert_allclose(again["initial_rmse_fit_n"], first["rmse_fit_n"], rtol=1e-9)
     bad = tmp_path / "bad.json"

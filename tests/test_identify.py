@@ -62,11 +62,17 @@ def test_recovers_other_laws(law, name, truth):
     assert np.all(np.abs(np.diff(window)) <= LBFGS_RTOL * np.abs(window[1:])), window
 
 
+# The fits below with a known preload share one log shape and one step count, so they build one set of programs
+# (the fit's programs take the log and the preload as arguments; the law, the sample rate and the Adam steps are static).
+SHAPE = {"n_trials": 2, "n_samples": 400}
+STEPS = {"adam_steps": 30, "lbfgs_steps": 20}
+
+
 def test_preload_from_sidecar_or_refused():
-    log = simulated_log(TRUE, n_trials=1, n_samples=300, preload_depth_m=0.004, seed=3)
-    res = identify(log, IdentifyConfig(preload="auto", adam_steps=3, lbfgs_steps=0))
+    log = simulated_log(TRUE, **SHAPE, preload_depth_m=0.004, seed=3)
+    res = identify(log, IdentifyConfig(preload="auto", **STEPS))
     assert res.preload_source == "sidecar" and res.params["preload_depth_m"] == pytest.approx(0.004)
-    given = identify(log, IdentifyConfig(preload_depth_m=0.005, adam_steps=3, lbfgs_steps=0))
+    given = identify(log, IdentifyConfig(preload_depth_m=0.005, **STEPS))
     assert given.preload_source == "given" and given.params["preload_depth_m"] == pytest.approx(0.005)
     bare = type(log)(t=log.t, z=log.z, fz=log.fz, vz_cmd=log.vz_cmd, trial=log.trial, source="bare.csv")
     with pytest.raises(UsageError, match="needs the sidecar to declare preload_depth_m"):
@@ -85,17 +91,18 @@ def test_position_cleaning_removes_spikes_and_keeps_the_signal():
 
 
 def test_prediction_is_zeroed_at_trial_start():
-    z = jnp.concatenate([jnp.zeros(10), jnp.linspace(0.0, 0.002, 50)])
-    f = predict_force(TRUE, z, 0.006, 0.008)
-    assert float(f[0]) == 0.0 and float(f[-1]) > 2.0
+    z = np.concatenate([np.zeros(10), np.linspace(0.0, 0.002, 50)])
+    f = np.asarray(predict_force(TRUE, z, 0.006, 0.008))
+    assert f[0] == 0.0 and f[-1] > 2.0
 
 
 def test_cli_identify_from_csv(tmp_path, capsys):
-    log = simulated_log(TRUE, n_trials=2, n_samples=400, seed=4)
+    log = simulated_log(TRUE, **SHAPE, seed=4)
     path = tmp_path / "run.csv"
     log.write(path)
     out = tmp_path / "fit"
-    rc = cli.main(["identify", "--data", str(path), "--out", str(out), "--adam-steps", "30", "--lbfgs-steps", "20"])
+    rc = cli.main(["identify", "--data", str(path), "--out", str(out), "--adam-steps", str(STEPS["adam_steps"]),
+                   "--lbfgs-steps", str(STEPS["lbfgs_steps"])])
     assert rc == 0
     params = json.loads((out / "params.json").read_text())
     assert params["law"] == "hysteretic" and params["preload_source"] == "sidecar"
@@ -130,9 +137,8 @@ def test_a_second_log_of_the_same_shape_compiles_nothing():
 
     from softforce._cache import compile_stats
 
-    cfg = IdentifyConfig(law="kelvin_voigt", adam_steps=10, lbfgs_steps=10)
-    law = contact.KelvinVoigt(stiffness_n_per_m=2000.0, damping_ns_per_m=40.0)
-    first, second = (simulated_log(law, n_trials=2, n_samples=300, seed=s) for s in (11, 12))
+    cfg = IdentifyConfig(**STEPS)
+    first, second = (simulated_log(TRUE, **SHAPE, seed=s) for s in (11, 12))
     identify(first, cfg)
     before = compile_stats()
     reused = identify(second, cfg)

@@ -10,7 +10,6 @@ import sys
 import textwrap
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
@@ -70,23 +69,29 @@ def _trained(small, epochs=2, key=0, **kw):
 
 # ----------------------------------------------------------------- network and pure inference
 
+# The module's forward pass and `apply` as references: one program per input shape, not one per operation.
+_forward = nnx.jit(lambda module, x: module(x))
+_apply = jax.jit(apply)
+
 
 def test_mlp_shapes_and_apply_matches_module():
     m = SpongeMLP(rngs=nnx.Rngs(0))
     assert [layer.kernel.shape for layer in list(m.hidden) + [m.out]] == [(3, 32), (32, 32), (32, 1)]
-    x = jax.random.normal(jax.random.key(1), (7, 3))
-    assert m(x).shape == (7, 1)
+    x = np.random.default_rng(1).normal(size=(7, 3)).astype(np.float32)
+    assert _forward(m, x).shape == (7, 1)
     xs = Scaler(mean=np.array([1.0, 2e-3, 2e-3]), scale=np.array([5.0, 4e-3, 4e-3]))
     ys = Scaler(mean=np.array(1e-4), scale=np.array(3e-3))
     g, s = nnx.split(m)
     nn = neural_params_from_state(g, s, xs, ys)
     X = np.array([[3.0, 1e-3, 1.1e-3], [0.0, 0.0, 0.0]])
-    ref = np.asarray(m(jnp.asarray(xs.transform(X), jnp.float32)))[:, 0] * 3e-3 + 1e-4
+    ref = np.asarray(_forward(m, xs.transform(X).astype(np.float32)))[:, 0] * 3e-3 + 1e-4
     np.testing.assert_allclose(apply(nn, X), ref, rtol=1e-5, atol=1e-9)
     np.testing.assert_allclose(predict(SpongeModel(nn), X), ref, rtol=1e-5, atol=1e-9)
     # the module view of a model holds the same weights
     model = SpongeModel(nn)
-    np.testing.assert_allclose(model.module()(jnp.ones((1, 3)))[:, 0], m(jnp.ones((1, 3)))[:, 0], rtol=1e-6)
+    ones = np.ones((1, 3), np.float32)
+    np.testing.assert_allclose(np.asarray(_forward(model.module(), ones))[:, 0], np.asarray(_forward(m, ones))[:, 0],
+                               rtol=1e-6)
 
 
 def test_feedforward_velocity_scalar_jit_scan_vmap():
@@ -94,19 +99,20 @@ def test_feedforward_velocity_scalar_jit_scan_vmap():
     nn = model.params
     v = feedforward_velocity(nn, 5.0, 1e-3, 1.1e-3)
     assert v.shape == ()
-    assert float(v) == pytest.approx(float(apply(nn, jnp.array([5.0, 1e-3, 1.1e-3]))), rel=1e-6)
-    f = jnp.linspace(0.0, 10.0, 20)
-    z = jnp.linspace(0.0, 5e-3, 21)
+    assert float(v) == pytest.approx(float(_apply(nn, np.array([5.0, 1e-3, 1.1e-3], np.float32))), rel=1e-6)
+    f = np.linspace(0.0, 10.0, 20, dtype=np.float32)
+    z = np.linspace(0.0, 5e-3, 21, dtype=np.float32)
 
     def body(carry, inp):  # how a controller calls it
         fk, zp, zk = inp
         return carry, feedforward_velocity(carry, fk, zp, zk)
 
     _, vs = jax.jit(lambda p: jax.lax.scan(body, p, (f, z[:-1], z[1:])))(nn)
-    np.testing.assert_allclose(vs, apply(nn, jnp.stack([f, z[:-1], z[1:]], -1)), rtol=1e-5, atol=1e-9)
-    batched = jax.vmap(feedforward_velocity, in_axes=(None, 0, 0, 0))(nn, f, z[:-1], z[1:])
+    np.testing.assert_allclose(vs, _apply(nn, np.stack([f, z[:-1], z[1:]], -1)), rtol=1e-5, atol=1e-9)
+    # the batch and the gradient each one program (jitted), not one per operation
+    batched = jax.jit(jax.vmap(feedforward_velocity, in_axes=(None, 0, 0, 0)))(nn, f, z[:-1], z[1:])
     np.testing.assert_allclose(batched, vs, rtol=1e-5, atol=1e-9)
-    g = jax.grad(lambda fk: feedforward_velocity(nn, fk, 1e-3, 1e-3))(2.0)
+    g = jax.jit(jax.grad(lambda fk: feedforward_velocity(nn, fk, 1e-3, 1e-3)))(2.0)
     assert np.isfinite(g)
     assert len(jax.tree.leaves(nn)) == 10  # a plain pytree: 3 kernels, 3 biases, 4 scaler arrays
 
@@ -119,12 +125,15 @@ def test_predict_rejects_bad_inputs():
         predict(model, np.full((2, 3), np.nan))
 
 
+_shuffle = jax.jit(shuffle_indices, static_argnums=1)  # as training runs it: one program per size
+
+
 @pytest.mark.parametrize("n", [1, 7, 4099])
 def test_shuffle_indices_is_a_permutation(n):
-    p = np.asarray(shuffle_indices(jax.random.key(3), n))
+    p = np.asarray(_shuffle(jax.random.key(3), n))
     np.testing.assert_array_equal(np.sort(p), np.arange(n))
     if n > 100:
-        assert not np.array_equal(p, np.asarray(shuffle_indices(jax.random.key(4), n)))
+        assert not np.array_equal(p, np.asarray(_shuffle(jax.random.key(4), n)))
 
 
 def test_shuffle_indices_limits():
@@ -141,6 +150,7 @@ def test_loss_decreases_and_history_shapes(small):
     check_history(state)
     assert set(hist) == {"train_loss", "val_loss", "train_mae_mps", "val_mae_mps"}
     assert all(v.shape == (2,) for v in hist.values())
+    hist = {k: np.asarray(v) for k, v in hist.items()}
     assert hist["train_loss"][1] < hist["train_loss"][0] and hist["val_loss"][1] < hist["val_loss"][0]
     assert int(state.epoch) == 2 and int(state.diverged_epoch) == -1
     # the trained network beats its own initialisation on held-out data
@@ -166,12 +176,12 @@ def test_vmap_over_seeds(small):
     states, hist = jax.jit(jax.vmap(train, in_axes=(0, None, None, None, None)))(keys, Xtr, ytr, Xva, yva)
     assert hist["val_loss"].shape == (8, 2)
     check_history(states)
-    k0 = jax.tree.leaves(states.params)[0]
+    k0 = np.asarray(jax.tree.leaves(states.params)[0])
     assert k0.shape[0] == 8 and not np.allclose(k0[0], k0[1])
     one, h_one = jitted(keys[3], Xtr, ytr, Xva, yva)
-    np.testing.assert_allclose(hist["train_loss"][3], h_one["train_loss"], rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(hist["train_loss"])[3], h_one["train_loss"], rtol=1e-4)
     for a, b in zip(jax.tree.leaves(states.params), jax.tree.leaves(one.params)):
-        np.testing.assert_allclose(a[3], b, rtol=1e-3, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(a)[3], b, rtol=1e-3, atol=1e-5)
 
 
 def test_nonfinite_loss_is_reported_with_epoch(small):
@@ -377,7 +387,8 @@ def test_run_train_end_to_end_deterministic_and_resumable(log_file, tmp_path):
 
 def test_train_main_and_errors(log_file, tmp_path, capsys):
     parser = add_train_arguments(argparse.ArgumentParser())
-    args = parser.parse_args(["--data", str(log_file), "--out", str(tmp_path / "o"), "--epochs", "1",
+    # 2 epochs: the chunk program of test_run_train_end_to_end_deterministic_and_resumable's run (same log, same loop)
+    args = parser.parse_args(["--data", str(log_file), "--out", str(tmp_path / "o"), "--epochs", "2",
                               "--batch-size", "32", "--seed", "3", "--no-progress", "--no-plots", "--keep-worse"])
     assert train_main(args) == 0
     assert "test MAE" in capsys.readouterr().out
