@@ -131,7 +131,8 @@ def _closed_loop(level: int, fusion_emitters: bool = False, expensive_passes_off
     """A 300-step closed-loop PI rollout's trace (ideal sensor) and the gradient of its force MSE (N^2).
 
     Compiled at XLA backend optimisation level `level`, with the CPU fusion emitters and LLVM's expensive
-    passes as given (the defaults: what softforce and the suite set); cached, so the tests below share runs.
+    passes as given (the defaults: what softforce and the suite set), as one program; cached, so the tests
+    below share runs.
     """
     import jax.numpy as jnp
 
@@ -150,9 +151,10 @@ def _closed_loop(level: int, fusion_emitters: bool = False, expensive_passes_off
         out = rollout(plant, smooth, PIController(), PIParams(*gains), k, force_ref=ref)
         return jnp.mean(jnp.square(out.trace.force_ref_n - out.trace.force_n))
 
-    trace = jax.jit(lambda k: rollout(plant, params, PIController(), PIParams(1e-3, 1e-2), k, force_ref=ref).trace,
-                    compiler_options=opts)(key)
-    grad = jax.jit(jax.grad(cost), compiler_options=opts)((1e-3, 1e-2), key)
+    def run(gains, k):
+        return rollout(plant, params, PIController(), PIParams(1e-3, 1e-2), k, force_ref=ref).trace, jax.grad(cost)(gains, k)
+
+    trace, grad = jax.jit(run, compiler_options=opts)((1e-3, 1e-2), key)
     assert all(np.isfinite(g) and g != 0.0 for g in grad)
     return [np.asarray(x) for x in jax.tree_util.tree_leaves((trace, grad))]
 

@@ -20,7 +20,7 @@ from softforce import trajectories as tr
 from softforce._cache import compile_stats
 from softforce.cells import DEFAULT_CELL, load_cell
 from softforce.config import load_config
-from softforce.control import PController, PIController, PIParams, PParams
+from softforce.control import PIController, PIParams
 from softforce.errors import UsageError
 from softforce.jobs import render, render_gl, robustness, sweep, tune
 from softforce.jobs.identify import simulated_log
@@ -57,21 +57,16 @@ def _cell_json(path, cell):
 
 
 @functools.cache
-def _direct(controller: str):
-    """A jitted rollout of `controller` on the old sinusoid, ``fn(plant_params, key, kp, ki) -> trace``."""
+def _direct():
+    """A jitted PI rollout on the old sinusoid, ``fn(plant_params, key, kp, ki) -> trace``: one program for the module."""
     plant = AxisPlant()
     ref = tr.study_force_reference("sinusoid", "old", n_samples=N)
-
-    def run(pp, k, kp, ki):
-        ctrl, params = (PIController(), PIParams(kp, ki)) if controller == "PI" else (PController(), PParams(kp))
-        return rollout(plant, pp, ctrl, params, k, force_ref=ref).trace
-
-    return jax.jit(run)
+    return jax.jit(lambda pp, k, kp, ki: rollout(plant, pp, PIController(), PIParams(kp, ki), k, force_ref=ref).trace)
 
 
-def _direct_mse(controller, cell, seed, kp=KP, ki=KI):
+def _direct_mse(cell, seed, kp=KP, ki=KI):
     pp = load_cell(cell).plant_params(AxisPlant().default_params())
-    trace = _direct(controller)(pp, jax.random.fold_in(jax.random.key(0), seed), kp, ki)
+    trace = _direct()(pp, jax.random.fold_in(jax.random.key(0), seed), kp, ki)
     return float(np.mean((np.asarray(trace.force_ref_n) - np.asarray(trace.force_n)) ** 2))
 
 
@@ -93,7 +88,7 @@ def test_sweep(tmp_path, cell):
     assert cli.main(["sweep", "--out", str(out), "--cell", cell, *SWEEP]) == 0
     _cell_json(out / "cell.json", cell)
     assert json.loads((out / "config.json").read_text())["cell"] == cell
-    np.testing.assert_allclose(read_results(out / "results.csv")["mse"], [_direct_mse("PI", cell, 0)], rtol=1e-5)  # the rollout ran on the cell
+    np.testing.assert_allclose(read_results(out / "results.csv")["mse"], [_direct_mse(cell, 0)], rtol=1e-5)  # the rollout ran on the cell
 
     # The sweep's program takes the cell as an argument: the same sweep on another cell compiles nothing
     # new (the program the command just ran) and gets that cell's answer.
@@ -103,7 +98,7 @@ def test_sweep(tmp_path, cell):
     before = compile_stats()
     mse = np.asarray(fn(shard_rows(rows, sharding))["mse"])[0]
     assert (compile_stats() - before).programs == 0
-    np.testing.assert_allclose(mse, _direct_mse("PI", _other(cell), 0), rtol=1e-5)
+    np.testing.assert_allclose(mse, _direct_mse(_other(cell), 0), rtol=1e-5)
 
 
 def test_a_sweep_on_a_changed_cell_file_does_not_resume(tmp_path, capsys):
@@ -118,10 +113,14 @@ def test_a_sweep_on_a_changed_cell_file_does_not_resume(tmp_path, capsys):
     assert "holds a sweep with other settings" in err and "cell.json" in err, err
 
 
+TUNE_PROGRAMS = ["--steps", "100", "--stiffness-range", "0.8,1.25"]
+"""tests/test_tune.py's CLI test's horizon and stiffness range: its programs, which take the cell as an argument."""
+
+
 def test_tune(tmp_path, cell):
     out = tmp_path / "t"
-    args = ["tune", "--out", str(out), "--cell", cell, "--iterations", "1", "--batch", "1", "--steps", str(N),
-            "--gradient-seeds", "2"]
+    args = ["tune", "--out", str(out), "--cell", cell, "--iterations", "1", "--batch", "1", "--gradient-seeds", "2",
+            *TUNE_PROGRAMS]
     assert cli.main(args) == 0
     _cell_json(out / "cell.json", cell)
     assert json.loads((out / "tuned.json").read_text())["cell"] == load_cell(cell).to_dict()
@@ -136,7 +135,7 @@ def test_tune(tmp_path, cell):
 
 def test_robust(tmp_path, cell):
     out = tmp_path / "r"
-    args = ["robust", "--out", str(out), "--cell", cell, "--scale", "tiny", "--controllers", "P", "--references",
+    args = ["robust", "--out", str(out), "--cell", cell, "--scale", "tiny", "--controllers", "PI", "--references",
             "sinusoid/old", "--stiffness", "1", "--recovery", "1", "--latency", "0", "--noise", "0", "--seeds", "1",
             "--joint", "0", "--steps", str(N), "--no-progress", "--no-plots"]
     assert cli.main(args) == 0
@@ -149,8 +148,8 @@ def test_robust(tmp_path, cell):
     cols = read_results(out / "results.csv")
     nominal = np.flatnonzero(cols["factor"] == "stiffness")  # the stiffness curve at 1: the nominal cell
     assert len(nominal) == 1
-    kp = robustness.DEFAULT_GAINS["P/sinusoid"]["kp_mps_per_n"]
-    np.testing.assert_allclose(cols["mse"][nominal[0]], _direct_mse("P", cell, 0, kp=kp), rtol=1e-5)
+    gains = robustness.DEFAULT_GAINS["PI/sinusoid"]  # the PI row: the module's one direct program (test_robustness.py: the P row)
+    np.testing.assert_allclose(cols["mse"][nominal[0]], _direct_mse(cell, 0, gains["kp_mps_per_n"], gains["ki_mps_per_ns"]), rtol=1e-5)
     # One program per plant and controller family serves every cell (the cell is its last argument).
     plant = robustness.shared_plant("axis")
     mine, other = (robust_evaluator(plant, "fixed", ("sinusoid/old",), N, False, c) for c in (cell, _other(cell)))
@@ -168,8 +167,8 @@ def backend():
 
 
 def test_render(tmp_path, cell, backend):
-    out = tmp_path / "c" / "clip.gif"
-    args = ["render", "--out", str(out), "--cell", cell, "--plant", "axis", "--seconds", "0.2", "--fps", "10",
+    out = tmp_path / "c" / "clip.gif"  # N samples, 2 frames: the rollout of the simulate test below, one program for both
+    args = ["render", "--out", str(out), "--cell", cell, "--plant", "axis", "--seconds", str(N * tr.DT_S), "--fps", "1.25",
             "--width", "240", "--height", "120", "--gains", f"{KP},{KI}", "--no-progress", "--backend", backend]
     assert cli.main(args) == 0
     _cell_json(tmp_path / "c" / "clip.gif.cell.json", cell)
@@ -182,7 +181,7 @@ def test_render_simulates_the_cell(cell):
     trace, info = render.simulate(render.RenderConfig(cell=cell, plant="axis", seconds=N * tr.DT_S, kp_mps_per_n=KP,
                                                       ki_mps_per_ns=KI))
     assert info["cell"] == load_cell(cell).to_dict()
-    direct = _direct("PI")(load_cell(cell).plant_params(AxisPlant().default_params()), jax.random.key(0), KP, KI)
+    direct = _direct()(load_cell(cell).plant_params(AxisPlant().default_params()), jax.random.key(0), KP, KI)
     np.testing.assert_allclose(trace.force_n, np.asarray(direct.force_n), rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(trace.depth_m, np.asarray(direct.depth_m), rtol=1e-6, atol=1e-12)
 
@@ -233,5 +232,5 @@ def test_simulated_log_of_a_cell(tmp_path):
     same = simulated_log(load_cell(path).plant_params().contact, n_trials=2, n_samples=300, preload_depth_m=0.008,
                          noise_n=0.1, seed=1)
     np.testing.assert_array_equal(log.fz, same.fz)
-    np.testing.assert_array_equal(simulated_log(n_trials=1, n_samples=50, cell="ideal").fz,
-                                  simulated_log(load_cell("ideal").plant_params().contact, n_trials=1, n_samples=50).fz)
+    np.testing.assert_array_equal(simulated_log(n_trials=2, n_samples=300, cell="ideal").fz,
+                                  simulated_log(load_cell("ideal").plant_params().contact, n_trials=2, n_samples=300).fz)

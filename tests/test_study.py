@@ -16,18 +16,24 @@ from softforce.jobs import findings as F
 from softforce.jobs.study import widen
 
 N = 600  # samples per trial: short, one compiled shape for the module
+KP, KI = 3.7e-3, 3.7e-2  # m/s per N, m/s per N s: the CPU run's old-sinusoid PI gains
+TRIALS = 3
+
+
+def _protocol_keys():
+    return jax.random.split(jax.random.key(3), 6)
 
 
 @pytest.fixture(scope="module")
 def protocol_run():
-    """A tuned PI (the CPU run's old-sinusoid gains) through 3 trials and fresh, on the study cell."""
+    """A tuned PI through `TRIALS` trials and fresh, on the study cell (its parameters baked into the program)."""
     cell = load_cell("study")
     plant = sf.AxisPlant()
     pp = cell.plant_params()
     ref = tr.study_force_reference("sinusoid", "old", n_samples=N)
-    refs = jax.tree_util.tree_map(lambda a: jnp.stack([a] * 3), ref)
-    ctrl, cp = sf.PIController(), sf.PIParams(3.7e-3, 3.7e-2)
-    keys = jax.random.split(jax.random.key(3), 6)
+    refs = jax.tree_util.tree_map(lambda a: jnp.stack([a] * TRIALS), ref)
+    ctrl, cp = sf.PIController(), sf.PIParams(KP, KI)
+    keys = _protocol_keys()
 
     @jax.jit
     def run(keys):
@@ -56,29 +62,33 @@ def test_without_a_rest_the_next_trial_starts_on_a_transient(protocol_run):
 
 def test_new_trial_returns_the_tool_to_the_preload_and_keeps_the_sponge_memory():
     plant, pp = sf.AxisPlant(), load_cell("ideal").plant_params()
-    new_trial = jax.jit(plant.new_trial, static_argnames="rest_steps")  # one program each, not one per operation
-    s0 = jax.jit(plant.reset)(pp, jax.random.key(0))
-    press = jax.jit(lambda s: jax.lax.scan(lambda s, _: (plant.step(pp, s, 0.005)[0], None), s, None, length=50)[0])
-    s = press(s0)  # press 2 mm deeper
-    s1 = new_trial(pp, s, jax.random.key(1))
+
+    @jax.jit  # one program, not one per operation
+    def trials(pp):
+        s0 = plant.reset(pp, jax.random.key(0))
+        s = jax.lax.scan(lambda s, _: (plant.step(pp, s, 0.005)[0], None), s0, None, length=50)[0]  # press 2 mm deeper
+        return s0, plant.new_trial(pp, s, jax.random.key(1)), plant.new_trial(pp, s, jax.random.key(1), rest_steps=1000)
+
+    s0, s1, rested = trials(pp)
     assert float(s1.physics.z_m) == pytest.approx(float(pp.preload_depth_m))
     leaves = lambda st: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(st.contact)])  # noqa: E731
     assert np.abs(leaves(s1) - leaves(s0)).max() > 1e-4  # the sponge remembers the press
-    rested = new_trial(pp, s, jax.random.key(1), rest_steps=1000)
     assert np.abs(leaves(rested) - leaves(s0)).max() < np.abs(leaves(s1) - leaves(s0)).max()
 
 
 def test_exploration_is_a_standard_deviation():
     ctrl = sf.ActorCriticController()
     p = sf.ActorCriticParams(actor_lr=0.0, critic_lr=0.0, explore_std_mps=2e-3, explore_std_init_mps=2e-3)
-    state = ctrl.init(p, jax.random.key(0))
 
     def body(state, _):
         state, u = ctrl.step(p, state, sf.ControlInput.of(force_n=0.0, force_ref_n=0.0))
         return state, u
 
-    _, us = jax.lax.scan(body, state, None, length=4000)
-    assert float(jnp.std(us)) == pytest.approx(2e-3, rel=0.05)
+    @jax.jit  # one program, not one per operation
+    def commands(key):
+        return jax.lax.scan(body, ctrl.init(p, key), None, length=4000)[1]
+
+    assert float(np.std(np.asarray(commands(jax.random.key(0))))) == pytest.approx(2e-3, rel=0.05)
 
 
 def test_named_cells_load_and_differ_where_the_study_measured():
@@ -161,29 +171,23 @@ def test_a_failed_actor_critic_is_never_reproduced():
     assert f["ac_least_degraded"]["verdict"] == "inconclusive"
 
 
-def test_another_cell_reuses_the_evaluation_programs_and_gets_its_own_answer():
+def test_another_cell_reuses_the_evaluation_programs_and_gets_its_own_answer(protocol_run):
     """The evaluation's programs take the cell's plant parameters as an argument: a run on another cell
-    compiles nothing new, and its numbers are that cell's (a rollout with them baked in agrees)."""
+    compiles nothing new, and its numbers are that cell's (a rollout with them baked in agrees: `protocol_run`'s
+    trials on the study cell, the same gains and keys)."""
     from softforce._cache import compile_stats
     from softforce.jobs.evaluate import protocol_check_fn
 
     plant = sf.AxisPlant()
     ref = tr.study_force_reference("sinusoid", "old", n_samples=N)
-    keys = jax.random.split(jax.random.key(5), 2)
-    kp, ki = jnp.asarray(3.7e-3), jnp.asarray(3.7e-2)
+    kp, ki = jnp.asarray(KP), jnp.asarray(KI)
     got = {}
-    for name in ("study", "ideal"):
+    for name in ("ideal", "study"):
         before = compile_stats()
-        got[name] = np.asarray(protocol_check_fn(plant, load_cell(name), 2)(kp, ki, ref, keys)[0])
+        got[name] = np.asarray(protocol_check_fn(plant, load_cell(name), TRIALS)(kp, ki, ref, _protocol_keys())[0])
         spent = compile_stats() - before
-    assert spent.programs == 0  # the ideal cell ran the study cell's program
-    ideal = load_cell("ideal")
-    pp = ideal.plant_params()
-    refs = jax.tree_util.tree_map(lambda a: jnp.stack([a] * 2), ref)
-    baked = jax.jit(jax.vmap(lambda k: sf.rollout_trials(plant, pp, sf.PIController(), sf.PIParams(kp, ki), k, force_refs=refs,
-                                                         rest_s=ideal.rest_between_trials_s).trace))(keys)
-    want = np.asarray(jnp.mean((baked.force_n - baked.force_ref_n) ** 2, axis=-1))
-    np.testing.assert_allclose(got["ideal"], want, rtol=1e-3)
+    assert spent.programs == 0  # the study cell ran the ideal cell's program
+    np.testing.assert_allclose(got["study"], np.asarray(protocol_run[0]), rtol=1e-3)
     assert not np.allclose(got["ideal"], got["study"], rtol=0.1)  # the cells differ, and so do the numbers
 
 

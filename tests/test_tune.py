@@ -67,7 +67,7 @@ def test_another_start_seed_and_optimiser_compile_nothing_new():
 
 
 def test_gradient_statistics_over_seeds():
-    cfg = TuneConfig(sensors="noisy", n_steps=100, stiffness_range=(0.8, 1.25))  # the CLI test's program
+    cfg = TuneConfig(sensors="noisy", n_steps=100, stiffness_range=(0.8, 1.25), batch=1)  # the CLI test's program (batch 1: its keys' shape)
     s = gradient_statistics(cfg, initial_theta(cfg), n_seeds=2)
     assert s["n_seeds"] == 2 and np.isfinite(s["cost_mean"])
     for k in ("log_kp", "log_ki"):
@@ -82,7 +82,7 @@ def test_a_changed_cell_reuses_the_compiled_gradient_and_gets_its_own(tmp_path):
     from softforce._cache import compile_stats
     from softforce.cells import load_cell
 
-    cfg = TuneConfig(sensors="noisy", n_steps=100, stiffness_range=(0.8, 1.25))  # the statistics test's program
+    cfg = TuneConfig(sensors="noisy", n_steps=100, stiffness_range=(0.8, 1.25), batch=1)  # the statistics test's program
     study = gradient_statistics(cfg, initial_theta(cfg), n_seeds=2)
     cell = load_cell("study").to_dict()
     cell["name"], cell["sponge"]["k_eq_n_per_m"] = "stiffer", 2.0 * cell["sponge"]["k_eq_n_per_m"]
