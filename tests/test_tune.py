@@ -26,7 +26,7 @@ from softforce.jobs.tune_grad import gradient_statistics, initial_theta, make_co
 def test_gradient_matches_float64_finite_differences(cfg):
     with jax.enable_x64(True):
         cost = make_cost(cfg)
-        theta = {k: jnp.asarray(v, jnp.float64) for k, v in initial_theta(cfg).items()}
+        theta = {k: np.asarray(v, np.float64) for k, v in initial_theta(cfg).items()}  # numpy: the differences compile nothing
         key = jax.random.key(3)
         vg = jax.jit(jax.value_and_grad(cost))  # one compilation: the gradient, and the costs of the differences
         _, g = vg(theta, key)
@@ -93,8 +93,8 @@ def test_a_changed_cell_reuses_the_compiled_gradient_and_gets_its_own(tmp_path):
     spent = compile_stats() - before
     assert spent.programs == spent.cache_hits, spent  # nothing compiled: the study cell's program ran
     assert got["cost_mean"] != study["cost_mean"]
-    baked = jax.jit(jax.vmap(jax.value_and_grad(make_cost(stiffer)), in_axes=(None, 0)))  # the cell as constants
-    v, _ = baked({k: jnp.asarray(x) for k, x in initial_theta(cfg).items()}, jax.random.split(jax.random.key(7), 2))
+    baked = jax.jit(jax.vmap(make_cost(stiffer), in_axes=(None, 0)))  # the cell as constants; the costs alone
+    v = baked({k: jnp.asarray(x) for k, x in initial_theta(cfg).items()}, jax.random.split(jax.random.key(7), 2))
     np.testing.assert_allclose(got["cost_mean"], float(np.mean(v)), rtol=1e-3)
 
 
