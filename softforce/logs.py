@@ -752,6 +752,11 @@ def _check_time_unit(log: Log, err, rate, rate_source, tol) -> None:
                   f"or convert t to seconds", None, "t")
 
 
+def _shown(field: str) -> str:
+    """A header field as a message shows it: quoted and escaped when it holds a newline or another control."""
+    return field if field.isprintable() else repr(field)
+
+
 def _check_header(header, err) -> dict[str, int]:
     known = REQUIRED_COLUMNS + OPTIONAL_COLUMNS
     seen = {}
@@ -771,7 +776,7 @@ def _check_header(header, err) -> dict[str, int]:
             hint = f"; did you mean {close[0]!r}? (rename it to {name!r})" if close else ""
             raise err(
                 f"missing column {name!r}{hint}; required columns: {', '.join(REQUIRED_COLUMNS)}; "
-                f"optional: {', '.join(OPTIONAL_COLUMNS)}; found: {', '.join(header) or 'none'}",
+                f"optional: {', '.join(OPTIONAL_COLUMNS)}; found: {', '.join(map(_shown, header)) or 'none'}",
                 0, name,
             )
     for h in unknown:

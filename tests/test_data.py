@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.signal
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from softforce.dataset import FILTER_ORDER, Scaler, make_dataset, trial_features
@@ -245,6 +245,7 @@ _HEADERS = st.sampled_from(["t,z,fz,vz_cmd", "t,z,fz,vz_cmd,trial", "t,z,fz,vz_c
     raw=st.one_of(st.none(), st.binary(max_size=64)),
     sidecar=st.one_of(st.none(), st.sampled_from(["{}", "{bad", '{"sample_rate_hz": "x"}', '{"sample_rate_hz": 125}', "null"])),
 )
+@example(header="", lines=['",t', 't,"'], good=0, sep="\n", raw=None, sidecar=None)  # a quoted newline in a header field
 def test_garbage_only_raises_usage_error(header, lines, good, sep, raw, sidecar):
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "g.csv"
