@@ -619,9 +619,8 @@ def random_steps(
     min_hold = max(1, int(round(float(h_lo) / dt)))
     max_hold = max(min_hold, int(round(float(h_hi) / dt)))
     n_segments = n // min_hold + 2  # enough holds to cover the trial (static)
-    ramp = float(rise_time_s) != 0.0
-    return _random_steps(key, l_lo, l_hi, dt, float(rise_time_s) if ramp else 1.0, min_hold, max_hold, n_segments, n,
-                         ramp)
+    rise = float(rise_time_s)
+    return _random_steps(key, l_lo, l_hi, dt, rise, min_hold, max_hold, n_segments, n, rise != 0.0)
 
 
 @eager_jit(static_argnums=(5, 6, 7, 8, 9))
