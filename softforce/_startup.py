@@ -1,4 +1,5 @@
-"""Process settings that XLA reads once: its log level, and the fast CPU path for MJX.
+"""Process settings: XLA's log level and the fast CPU path for MJX, which XLA reads once, and Python's
+garbage collector in a process that traces JAX programs.
 
 Both are environment variables: XLA reads the log level when its library loads, and the flags
 when JAX starts its first backend. A variable the user has set is always left alone, and once
@@ -18,15 +19,24 @@ JAX has started nothing here can change it any more.
   process on a flag it does not know); ``SOFTFORCE_XLA_DEFAULTS=1`` keeps XLA's defaults.
   softforce's own jobs compile MJX work with `softforce.plants.mjx.fast_jit`, which passes the
   same option per compilation, and leave the process's flags as they are.
+* `collect_less`, called by the command line before a command runs (and by the test suite after
+  it collects the tests), moves the objects alive then (modules, classes, JAX's tables: never
+  garbage) out of the collector's reach (`gc.freeze`) and raises its thresholds (`GC_THRESHOLDS`).
+  Tracing and lowering a program allocate hundreds of thousands of objects, and with Python's
+  defaults every 700 of them start a collection, every 7000 a second-generation one and some of
+  them a full pass over the whole heap: 1.0 s of a 17 s MJX compile, 11 s of each test worker's
+  3.5 minutes (docs/performance.md). Nothing else changes: the same programs, the same bits.
+  ``SOFTFORCE_GC_DEFAULTS=1`` keeps Python's defaults.
 """
 
 from __future__ import annotations
 
+import gc
 import os
 import re
 import sys
 
-__all__ = ["CPU_FLAG", "VERIFIED_JAXLIB", "configure", "fast_cpu_path"]
+__all__ = ["CPU_FLAG", "GC_THRESHOLDS", "VERIFIED_JAXLIB", "collect_less", "configure", "fast_cpu_path"]
 
 CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
 """The XLA flag of the fast CPU path for MJX (what `softforce.plants.mjx.fast_jit` passes per compilation)."""
@@ -110,4 +120,37 @@ def fast_cpu_path(environ=None, *, started: bool | None = None) -> bool:
             or not _jaxlib_version().startswith(VERIFIED_JAXLIB)):
         return False
     env["XLA_FLAGS"] = f"{flags} {CPU_FLAG}".strip()
+    return True
+
+
+_COLLECTING_LESS = False
+
+GC_THRESHOLDS = (20_000, 20, 50)
+"""`gc.set_threshold` values of `collect_less` (Python's defaults: ``(700, 10, 10)``)."""
+
+
+def collect_less(environ=None) -> bool:
+    """Freeze the objects alive now and raise the collector's thresholds (`GC_THRESHOLDS`); whether it did.
+
+    Call it once the imports are done, in a process that owns its interpreter (a command, a test
+    worker), not from library code; only the first call acts (a later one would freeze what earlier
+    work left alive). Garbage in cycles is still collected, less often.
+
+    Args:
+      environ: where to read ``SOFTFORCE_GC_DEFAULTS`` (``os.environ`` by default); set, nothing changes.
+
+    Returns:
+      False where ``SOFTFORCE_GC_DEFAULTS`` keeps Python's defaults or an earlier call acted.
+
+    Examples:
+      >>> collect_less({"SOFTFORCE_GC_DEFAULTS": "1"})   # Python's defaults stay
+      False
+    """
+    global _COLLECTING_LESS
+    env = os.environ if environ is None else environ
+    if _COLLECTING_LESS or env.get("SOFTFORCE_GC_DEFAULTS", "").strip().lower() not in ("", "0", "false", "no", "off"):
+        return False
+    _COLLECTING_LESS = True
+    gc.freeze()
+    gc.set_threshold(*GC_THRESHOLDS)
     return True

@@ -372,6 +372,7 @@ def effective_config(args) -> dict:
 def main(argv=None) -> int:
     """Run ``softforce ARGS``; returns the exit code (argparse's own errors exit with 2)."""
     from ._cache import compile_stats, split_no_cache, start_cli_cache
+    from ._startup import collect_less
 
     argv, no_cache = split_no_cache(list(sys.argv[1:] if argv is None else argv))  # --no-cache: see softforce._cache
     parser = build_parser(_command_of(argv))
@@ -404,6 +405,7 @@ def main(argv=None) -> int:
             set_cli_output(args.out, overwrite=bool(getattr(args, "overwrite", False)),
                            kind="folder" if getattr(out_action, "metavar", None) == "DIR" else "file")
         start_cli_cache(no_cache)
+        collect_less()  # softforce._startup: the imports are done; tracing allocates by the million
         before = compile_stats()
         from .jobs.progress import bars
 

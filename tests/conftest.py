@@ -276,6 +276,14 @@ def pytest_configure(config):
         config.pluginmanager.register(_CompileReport(config), "softforce-compile-report")
 
 
+def pytest_collection_finish(session):
+    """The test modules are imported: collect garbage as a softforce command does (`softforce._startup.collect_less`:
+    about 11 s of each worker's run went on Python's collector with its defaults, docs/performance.md)."""
+    from softforce._startup import collect_less
+
+    collect_less()
+
+
 # --------------------------------------------------------------------------- the order of the run
 
 _DURATIONS = os.path.join(os.path.dirname(__file__), "scope_durations.json")

@@ -71,6 +71,34 @@ def test_start_up_rules(monkeypatch):
 
 
 @pytest.mark.e2e
+def test_collect_less_acts_once_and_keeps_the_defaults_on_request(monkeypatch):
+    import gc
+    import weakref
+
+    monkeypatch.setattr(_startup, "_COLLECTING_LESS", False)
+    before, frozen = gc.get_threshold(), gc.get_freeze_count()
+    try:
+        gc.set_threshold(700, 10, 10)
+        assert _startup.collect_less({"SOFTFORCE_GC_DEFAULTS": "1"}) is False and gc.get_threshold() == (700, 10, 10)
+        alive = [[] for _ in range(10)]
+        assert _startup.collect_less({}) is True
+        assert gc.get_threshold() == _startup.GC_THRESHOLDS and gc.get_freeze_count() >= frozen + len(alive)
+        gc.set_threshold(700, 10, 10)
+        assert _startup.collect_less({}) is False and gc.get_threshold() == (700, 10, 10)  # once per process
+
+        class Node:
+            pass
+
+        node = Node()
+        node.me = node
+        ref = weakref.ref(node)
+        del node
+        gc.collect()
+        assert ref() is None  # garbage in cycles is still collected
+    finally:
+        gc.set_threshold(*before)
+
+
 def test_mjx_import_prints_nothing():
     """mujoco.mjx prints 'Failed to import warp' on stdout when Warp is missing: softforce's commands do not."""
     p = subprocess.run([sys.executable, "-m", "softforce", "info"], env=_clean_env(), capture_output=True, text=True, timeout=300)
