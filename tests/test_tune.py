@@ -49,17 +49,44 @@ def test_adam_lowers_the_cost():
     assert res.rollouts == 20 * 1 * 3 and res.skipped_steps == 0
 
 
+def test_optimiser_steps_follow_optax_clip_adam_and_cosine_schedule():
+    """tune's one compiled step (settings as arguments) against optax's own chain with its cosine schedule, eager."""
+    import optax
+
+    from softforce.jobs.tune_grad import _hyperparams, _optimizer_programs
+
+    cfg = TuneConfig(iterations=6, learning_rate=0.2, b1=0.7, b2=0.95, clip_norm=0.8, final_lr_fraction=0.3)
+    ref = optax.chain(optax.clip_by_global_norm(cfg.clip_norm),
+                      optax.adam(optax.cosine_decay_schedule(cfg.learning_rate, cfg.iterations, cfg.final_lr_fraction),
+                                 b1=cfg.b1, b2=cfg.b2))
+    init, step = _optimizer_programs()
+    theta = {"log_kp": jnp.float32(-6.0), "log_ki": jnp.float32(-4.0)}
+    got, state, ref_theta, ref_state = theta, init(theta, _hyperparams(cfg)), theta, ref.init(theta)
+    rng = np.random.default_rng(3)
+    for i in range(8):  # past `iterations`: the rate stays at its floor; one step has a gradient over the clip
+        grads = {k: jnp.asarray(rng.normal(size=2) * (5.0 if i == 2 else 0.5), jnp.float32) for k in theta}
+        got, state, cost, gnorm, _ = step(got, state, jnp.ones(2), grads, _hyperparams(cfg))
+        updates, ref_state = ref.update({k: jnp.mean(g) for k, g in grads.items()}, ref_state, ref_theta)
+        ref_theta = optax.apply_updates(ref_theta, updates)
+        for k in theta:
+            np.testing.assert_allclose(float(got[k]), float(ref_theta[k]), rtol=2e-6, err_msg=f"step {i}, {k}")
+    bad = {k: jnp.asarray([np.nan, 1.0], jnp.float32) for k in theta}
+    after, _, _, gnorm, _ = step(got, state, jnp.ones(2), bad, _hyperparams(cfg))
+    assert not np.isfinite(float(gnorm)) and all(np.isfinite(float(v)) for v in after.values())  # skipped, not NaN
+
+
 def test_another_start_seed_and_optimiser_compile_nothing_new():
-    """The programs take the log-gains, the keys and the plant parameters as arguments: a second tune that
-    changes only those and the optimiser's settings runs on the first one's compiled gradient, and its
-    gradient statistics (any number of seeds) on the same program."""
+    """The programs take the log-gains, the keys, the plant parameters and the optimiser's settings as arguments:
+    a second tune that changes only those compiles nothing (its gradient and its optimiser steps run the first
+    one's programs), and its gradient statistics (any number of seeds) run on the same gradient program."""
     from softforce._cache import compile_stats
 
     first = tune(TuneConfig(sensors="ideal", n_steps=100, iterations=2, batch=1))  # tune_grad's doctest's program
     before = compile_stats()
-    cfg = TuneConfig(sensors="noisy", n_steps=100, iterations=3, batch=1, learning_rate=0.1, b1=0.5, seed=4,
-                     init_kp=2e-3, init_ki=3e-2)
+    cfg = TuneConfig(sensors="noisy", n_steps=100, iterations=3, batch=1, learning_rate=0.1, b1=0.5, b2=0.99, seed=4,
+                     init_kp=2e-3, init_ki=3e-2, clip_norm=0.5, final_lr_fraction=0.5)
     again = tune(cfg)
+    assert (compile_stats() - before).programs == 0
     stats = gradient_statistics(cfg, again.theta, n_seeds=3)
     spent = compile_stats() - before
     assert spent.seconds < 0.5, spent  # a handful of one-operation programs at most, no rollout

@@ -108,6 +108,14 @@ def initial_theta(cfg, with_ff: bool = False) -> dict:
     return theta
 
 
+def _named_gains(exp_theta: dict, cfg, ff=None) -> dict:
+    """`gains_of` from the exponentials of the log-parameters (as `tune`'s step returns them), as Python floats."""
+    out = {"kp_mps_per_n": float(exp_theta["log_kp"]), "ki_mps_per_ns": float(exp_theta.get("log_ki", 0.0))}
+    if ff is not None:
+        out["ff_scale"] = float(exp_theta["log_ff_scale"]) if "log_ff_scale" in exp_theta else float(np.float32(cfg.init_ff_scale))
+    return out
+
+
 def gains_of(theta: dict, cfg, ff=None) -> dict:
     """Physical gains of log-parameters: ``kp_mps_per_n``, ``ki_mps_per_ns`` (0 for P), ``ff_scale``.
 
@@ -306,11 +314,54 @@ def _mean_value_and_grad(per_seed):
     return vg
 
 
-def _optimizer(cfg):
+def _clipped_adam(learning_rate, b1, b2, clip_norm):
     import optax
 
-    schedule = optax.cosine_decay_schedule(cfg.learning_rate, cfg.iterations, cfg.final_lr_fraction)
-    return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adam(schedule, b1=cfg.b1, b2=cfg.b2))
+    return optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(learning_rate, b1=b1, b2=b2))
+
+
+def _hyperparams(cfg) -> dict:
+    """`tune`'s optimiser settings as float32 scalars: arguments of its compiled steps, not constants in them."""
+    return {k: np.float32(v) for k, v in (("learning_rate", cfg.learning_rate), ("final_lr_fraction", cfg.final_lr_fraction),
+                                          ("iterations", cfg.iterations), ("b1", cfg.b1), ("b2", cfg.b2),
+                                          ("clip_norm", cfg.clip_norm))}
+
+
+@functools.cache
+def _optimizer_programs():
+    """`tune`'s host side as two jitted programs that serve every `TuneConfig` and batch shape: ``init(theta, hp)``
+    and ``step(theta, state, costs, grads, hp) -> (theta, state, mean cost, gradient norm, exp(theta) before the step)``.
+
+    The optimiser is ``clip_by_global_norm`` then ``adam`` (optax) with their settings as traced hyperparameters
+    (`optax.inject_hyperparams`), the learning rate decaying by cosine (`optax.cosine_decay_schedule`'s formula)
+    from ``learning_rate`` to ``final_lr_fraction`` of it over ``iterations`` steps. A non-finite gradient is
+    replaced by zeros (the step is skipped, the moments decay). Another learning rate, decay or seed compiles
+    nothing new (tests/test_tune.py).
+    """
+    import optax
+
+    opt = optax.inject_hyperparams(_clipped_adam)(learning_rate=0.0, b1=0.0, b2=0.0, clip_norm=0.0)
+
+    def init(theta, hp):
+        state = opt.init(theta)
+        return state._replace(hyperparams={k: hp[k] for k in state.hyperparams})
+
+    def step(theta, state, costs, grads, hp):
+        grad = jax.tree_util.tree_map(lambda g: jnp.mean(g, axis=0), grads)
+        gnorm = optax.tree.norm(grad)
+        grad = jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(gnorm), g, jnp.zeros_like(g)), grad)
+        t = jnp.minimum(state.count.astype(jnp.float32), hp["iterations"])
+        decayed = (1.0 - hp["final_lr_fraction"]) * 0.5 * (1.0 + jnp.cos(jnp.pi * t / hp["iterations"])) + hp["final_lr_fraction"]
+        state = state._replace(hyperparams={**state.hyperparams, "learning_rate": hp["learning_rate"] * decayed})
+        updates, state = opt.update(grad, state, theta)
+        return optax.apply_updates(theta, updates), state, jnp.mean(costs), gnorm, jax.tree_util.tree_map(jnp.exp, theta)
+
+    return jax.jit(init), jax.jit(step)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _step_keys(master, i, batch: int):
+    return jax.random.split(jax.random.fold_in(master, i), batch)
 
 
 def tune(cfg, *, plant=None, ff=None, progress: bool = False) -> TuneResult:
@@ -329,47 +380,36 @@ def tune(cfg, *, plant=None, ff=None, progress: bool = False) -> TuneResult:
     Raises:
       SoftforceError: every step's gradient was non-finite.
     """
-    import optax
-
     from .progress import bar
 
-    vg = value_and_grad_fn(cfg, plant, ff)
-    opt = _optimizer(cfg)
+    per_seed = per_seed_value_and_grad_fn(cfg, plant, ff)
+    init, step = _optimizer_programs()
+    hp = _hyperparams(cfg)
     theta = initial_theta(cfg, with_ff=ff is not None)
-    state = opt.init(theta)
+    state = init(theta, hp)
     master = jax.random.key(cfg.seed)
 
-    def keys(i):
-        return jax.random.split(jax.random.fold_in(master, i), cfg.batch)
-
     t0 = time.perf_counter()
-    jax.block_until_ready(vg.lower(theta, keys(0)).compile())
+    jax.block_until_ready(per_seed.lower(theta, _step_keys(master, 0, cfg.batch)).compile())
     compile_s = time.perf_counter() - t0
-    hist = {"cost": [], "grad_norm": [], "skipped": []}
-    names = list(gains_of(theta, cfg, ff))
-    hist.update({n: [] for n in names})
+    hist = {"cost": [], "grad_norm": [], "skipped": []} | {n: [] for n in _named_gains({"log_kp": 1.0}, cfg, ff)}
     t0 = time.perf_counter()
     for i in bar(range(cfg.iterations), desc="tune", unit="step", enabled=progress):
-        value, grad = vg(theta, keys(i))
-        gnorm = float(optax.tree.norm(grad))
-        bad = not np.isfinite(gnorm)
-        if bad:
-            grad = jax.tree_util.tree_map(jnp.zeros_like, grad)
-        g = gains_of(theta, cfg, ff)
-        for n in names:
-            hist[n].append(float(g[n]))
+        costs, grads = per_seed(theta, _step_keys(master, i, cfg.batch))
+        theta, state, value, gnorm, exp_theta = step(theta, state, costs, grads, hp)
+        gnorm = float(gnorm)
+        for n, v in _named_gains(exp_theta, cfg, ff).items():
+            hist[n].append(v)
         hist["cost"].append(float(value))
         hist["grad_norm"].append(gnorm)
-        hist["skipped"].append(int(bad))
-        updates, state = opt.update(grad, state, theta)
-        theta = optax.apply_updates(theta, updates)
+        hist["skipped"].append(int(not np.isfinite(gnorm)))
     jax.block_until_ready(theta)
     wall = time.perf_counter() - t0
     skipped = int(sum(hist["skipped"]))
     if skipped == cfg.iterations:
         raise SoftforceError("every gradient step was non-finite; start from smaller gains (--init-kp, --init-ki)")
     return TuneResult(
-        gains={k: float(v) for k, v in gains_of(theta, cfg, ff).items()},
+        gains=_named_gains(jax.tree_util.tree_map(jnp.exp, theta), cfg, ff),
         theta={k: float(v) for k, v in theta.items()},
         history=hist,
         rollouts=cfg.iterations * cfg.batch * ROLLOUTS_PER_GRADIENT,
