@@ -656,6 +656,13 @@ def test_timings_come_from_recorded_runs():
     assert timed <= set(records), f"blocks marked `time` with no record: {sorted(timed - set(records))}"
 
 
+def test_dependencies_page_matches_pyproject():
+    """docs/dependencies.md's table gives every run-time dependency of pyproject.toml, with its version range."""
+    rows = dict(re.findall(r"^\| \*\*([\w-]+)\*\*[^|]*\| `([^`]*)` \|", (ROOT / "docs" / "dependencies.md").read_text(encoding="utf-8"), re.M))
+    declared = dict(re.fullmatch(r"([\w-]+)(.*)", d.replace(" ", "")).groups() for d in _pyproject()["project"]["dependencies"])
+    assert rows == declared
+
+
 def test_docs_site_needs_no_network():
     """The site's scripts and styles are local (equations render offline), and MathJax comes with the docs extra."""
     text = (ROOT / "mkdocs.yml").read_text(encoding="utf-8")
