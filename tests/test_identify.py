@@ -142,6 +142,7 @@ def test_a_second_log_of_the_same_shape_compiles_nothing():
     identify(first, cfg)
     before = compile_stats()
     reused = identify(second, cfg)
+    identify(second, dataclasses.replace(cfg, adam_lr=0.5 * cfg.adam_lr, adam_steps=cfg.adam_steps + 1))  # Adam's settings are arguments too
     assert (compile_stats() - before).programs == 0
     built = []
     for steps in (cfg.lbfgs_steps, 1):  # L-BFGS's first step and the later ones run one program (optax starts it weak-typed)

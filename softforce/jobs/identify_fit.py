@@ -341,18 +341,31 @@ def _rmses(th, u_d0, z, fz, fit, hold, *, law_name, dt):
 
 
 @functools.lru_cache(maxsize=None)
-def _adam(lr: float, steps: int):
+def _adam():
+    """Adam with its learning rate a traced hyperparameter (`optax.inject_hyperparams`): set per step by `_adam_step`."""
     import optax
 
-    return optax.adam(optax.cosine_decay_schedule(lr, steps, 0.1))
+    return optax.inject_hyperparams(optax.adam)(learning_rate=0.0)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC + ("lr", "steps"))
-def _adam_step(th, st, u, z, fz, m, *, law_name, dt, lr, steps):
+@jax.jit
+def _adam_init(th, hp):
+    st = _adam().init(th)
+    return st._replace(hyperparams={**st.hyperparams, "learning_rate": hp["lr"]})
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _adam_step(th, st, u, z, fz, m, hp, *, law_name, dt):
+    """One Adam step of the loss; the learning rate decays by cosine from ``hp["lr"]`` to a tenth of it over
+    ``hp["steps"]`` steps (`optax.cosine_decay_schedule`'s formula). The rate and the step count are arguments:
+    another ``adam_lr`` or ``adam_steps`` compiles nothing new."""
     import optax
 
     v, g = jax.value_and_grad(lambda t: _loss(law_name, dt, t, u, z, fz, m))(th)
-    upd, st = _adam(lr, steps).update(g, st, th)
+    t = jnp.minimum(st.count.astype(hp["steps"].dtype), hp["steps"])
+    lr = hp["lr"] * ((1.0 - 0.1) * (0.5 * (1.0 + jnp.cos(jnp.pi * t / hp["steps"]))) + 0.1)
+    st = st._replace(hyperparams={**st.hyperparams, "learning_rate": lr})
+    upd, st = _adam().update(g, st, th)
     return optax.apply_updates(th, upd), st, v
 
 
@@ -455,10 +468,10 @@ def _identify(log, cfg, init, progress: bool) -> IdentifyResult:
     # 1. Adam on the law's parameters, the preload held at its start.
     th, u = theta0, u_start
     if cfg.adam_steps:
-        adam = {"lr": float(cfg.adam_lr), "steps": int(cfg.adam_steps)}
-        st = jax.jit(_adam(**adam).init)(th)
+        hp = {"lr": np.float64(cfg.adam_lr), "steps": np.float64(cfg.adam_steps)}
+        st = _adam_init(th, hp)
         for _ in range(cfg.adam_steps):
-            new, st, v = _adam_step(th, st, u, z, fz, fit_j, **static, **adam)
+            new, st, v = _adam_step(th, st, u, z, fz, fit_j, hp, **static)
             keep(v, th, u)
             th = new
             bar.update(1)
