@@ -267,7 +267,7 @@ def cached_program(builder):
 def value_and_grad_fn(cfg, plant=None, ff=None):
     """``(theta, keys (B,)) -> (mean cost, mean gradient)`` of a batch on the smooth sponge: the mean over seeds of
     `per_seed_value_and_grad_fn`, whose compiled program it runs (cached and shared by every cell); its ``lower``
-    is that program's. `tune`'s step."""
+    is that program's. `tune` takes the same mean inside its compiled optimiser step."""
     return _mean_value_and_grad(per_seed_value_and_grad_fn(cfg, plant, ff))
 
 
