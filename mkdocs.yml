@@ -148,6 +148,7 @@ nav:
       - Neural model:
           - Model: api/model.md
           - Training: api/training.md
+          - Optimiser settings: api/optim.md
           - Checkpoints: api/checkpoint.md
           - Training job: api/train.md
       - Control:

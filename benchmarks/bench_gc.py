@@ -25,12 +25,10 @@ import subprocess
 import sys
 import tempfile
 
-COMMANDS = {
-    "sweep": ["sweep", "--kp", "1e-3,3e-3", "--ki", "1e-2,3e-2", "--references", "sinusoid/old,step/old", "--seeds", "2",
-              "--steps", "1100", "--chunk-size", "16", "--no-progress", "--no-plots"],
-    "tune": ["tune", "--steps", "300", "--iterations", "5", "--batch", "1", "--gradient-seeds", "2", "--no-progress"],
-    "reproduce": ["reproduce", "--scale", "tiny", "--no-progress"],
-}
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_cache import COMMANDS as _CACHE_COMMANDS  # noqa: E402 - the same small commands as the cache benchmark
+
+COMMANDS = {name: _CACHE_COMMANDS[name] for name in ("sweep", "tune", "reproduce")}
 
 _RUN = r"""
 import gc, json, resource, sys, time

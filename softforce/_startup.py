@@ -47,6 +47,11 @@ VERIFIED_JAXLIB = ("0.10.",)
 _FLAG_RE = re.compile(r"--xla_cpu_use_fusion_emitters(?:=(\S*))?")
 
 
+def _set(env, name: str) -> bool:
+    """Whether the switch `name` is on in `env` (anything but unset, empty, 0, false, no or off)."""
+    return env.get(name, "").strip().lower() not in ("", "0", "false", "no", "off")
+
+
 def _backends_started() -> bool:
     if "jax" not in sys.modules:
         return False
@@ -116,8 +121,7 @@ def fast_cpu_path(environ=None, *, started: bool | None = None) -> bool:
         return given[-1].strip().lower() in ("false", "0")
     if started is None:
         started = _backends_started()
-    if (started or env.get("SOFTFORCE_XLA_DEFAULTS", "").strip().lower() not in ("", "0", "false", "no", "off")
-            or not _jaxlib_version().startswith(VERIFIED_JAXLIB)):
+    if started or _set(env, "SOFTFORCE_XLA_DEFAULTS") or not _jaxlib_version().startswith(VERIFIED_JAXLIB):
         return False
     env["XLA_FLAGS"] = f"{flags} {CPU_FLAG}".strip()
     return True
@@ -148,7 +152,7 @@ def collect_less(environ=None) -> bool:
     """
     global _COLLECTING_LESS
     env = os.environ if environ is None else environ
-    if _COLLECTING_LESS or env.get("SOFTFORCE_GC_DEFAULTS", "").strip().lower() not in ("", "0", "false", "no", "off"):
+    if _COLLECTING_LESS or _set(env, "SOFTFORCE_GC_DEFAULTS"):
         return False
     _COLLECTING_LESS = True
     gc.freeze()

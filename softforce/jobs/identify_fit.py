@@ -26,6 +26,7 @@ import numpy as np
 
 from .. import contact
 from ..errors import SoftforceError, UsageError
+from ..optim import cosine_decay, with_hyperparams
 
 __all__ = [
     "DEFAULT_PRELOAD_DEPTH_M",
@@ -350,22 +351,19 @@ def _adam():
 
 @jax.jit
 def _adam_init(th, hp):
-    st = _adam().init(th)
-    return st._replace(hyperparams={**st.hyperparams, "learning_rate": hp["lr"]})
+    return with_hyperparams(_adam().init(th), learning_rate=hp["lr"])
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
 def _adam_step(th, st, u, z, fz, m, hp, *, law_name, dt):
     """One Adam step of the loss; the learning rate decays by cosine from ``hp["lr"]`` to a tenth of it over
-    ``hp["steps"]`` steps (`optax.cosine_decay_schedule`'s formula). The rate and the step count are arguments:
+    ``hp["steps"]`` steps (`softforce.optim.cosine_decay`). The rate and the step count are arguments:
     another ``adam_lr`` or ``adam_steps`` compiles nothing new."""
     import optax
 
     v, g = jax.value_and_grad(lambda t: _loss(law_name, dt, t, u, z, fz, m))(th)
-    t = jnp.minimum(st.count.astype(hp["steps"].dtype), hp["steps"])
-    lr = hp["lr"] * ((1.0 - 0.1) * (0.5 * (1.0 + jnp.cos(jnp.pi * t / hp["steps"]))) + 0.1)
-    st = st._replace(hyperparams={**st.hyperparams, "learning_rate": lr})
-    upd, st = _adam().update(g, st, th)
+    lr = cosine_decay(hp["lr"], st.count, hp["steps"], 0.1)
+    upd, st = _adam().update(g, with_hyperparams(st, learning_rate=lr), th)
     return optax.apply_updates(th, upd), st, v
 
 

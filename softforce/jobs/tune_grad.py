@@ -36,6 +36,7 @@ from ..cells import load_cell
 from ..contact import default_sponge, scaled_sponge
 from ..errors import SoftforceError
 from ..jit import BoundJit
+from ..optim import cosine_decay, with_hyperparams
 from ..rollout import SafetyLimits, rollout
 from ..sensors import SensorParams
 from .study import make_controller, parse_reference
@@ -108,11 +109,12 @@ def initial_theta(cfg, with_ff: bool = False) -> dict:
     return theta
 
 
-def _named_gains(exp_theta: dict, cfg, ff=None) -> dict:
-    """`gains_of` from the exponentials of the log-parameters (as `tune`'s step returns them), as Python floats."""
-    out = {"kp_mps_per_n": float(exp_theta["log_kp"]), "ki_mps_per_ns": float(exp_theta.get("log_ki", 0.0))}
+def _gains_of_exp(exp_theta: dict, cfg, ff=None) -> dict:
+    """`gains_of` from the exponentials of the log-parameters (as `tune`'s compiled step returns them)."""
+    out = {"kp_mps_per_n": exp_theta["log_kp"],
+           "ki_mps_per_ns": exp_theta["log_ki"] if "log_ki" in exp_theta else jnp.zeros_like(exp_theta["log_kp"])}
     if ff is not None:
-        out["ff_scale"] = float(exp_theta["log_ff_scale"]) if "log_ff_scale" in exp_theta else float(np.float32(cfg.init_ff_scale))
+        out["ff_scale"] = exp_theta["log_ff_scale"] if "log_ff_scale" in exp_theta else jnp.asarray(cfg.init_ff_scale, float)
     return out
 
 
@@ -134,11 +136,7 @@ def gains_of(theta: dict, cfg, ff=None) -> dict:
       >>> {k: round(float(v), 6) for k, v in gains.items()}
       {'kp_mps_per_n': 0.001, 'ki_mps_per_ns': 0.01}
     """
-    out = {"kp_mps_per_n": jnp.exp(theta["log_kp"]),
-           "ki_mps_per_ns": jnp.exp(theta["log_ki"]) if "log_ki" in theta else jnp.zeros_like(theta["log_kp"])}
-    if ff is not None:
-        out["ff_scale"] = jnp.exp(theta["log_ff_scale"]) if "log_ff_scale" in theta else jnp.asarray(cfg.init_ff_scale, float)
-    return out
+    return _gains_of_exp(jax.tree_util.tree_map(jnp.exp, theta), cfg, ff)
 
 
 def controller_of(cfg, gains: dict, ff):
@@ -333,7 +331,7 @@ def _optimizer_programs():
     and ``step(theta, state, costs, grads, hp) -> (theta, state, mean cost, gradient norm, exp(theta) before the step)``.
 
     The optimiser is ``clip_by_global_norm`` then ``adam`` (optax) with their settings as traced hyperparameters
-    (`optax.inject_hyperparams`), the learning rate decaying by cosine (`optax.cosine_decay_schedule`'s formula)
+    (`optax.inject_hyperparams`), the learning rate decaying by cosine (`softforce.optim.cosine_decay`)
     from ``learning_rate`` to ``final_lr_fraction`` of it over ``iterations`` steps. A non-finite gradient is
     replaced by zeros (the step is skipped, the moments decay). Another learning rate, decay or seed compiles
     nothing new (tests/test_tune.py).
@@ -344,16 +342,14 @@ def _optimizer_programs():
 
     def init(theta, hp):
         state = opt.init(theta)
-        return state._replace(hyperparams={k: hp[k] for k in state.hyperparams})
+        return with_hyperparams(state, **{k: hp[k] for k in state.hyperparams})
 
     def step(theta, state, costs, grads, hp):
         grad = jax.tree_util.tree_map(lambda g: jnp.mean(g, axis=0), grads)
         gnorm = optax.tree.norm(grad)
         grad = jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(gnorm), g, jnp.zeros_like(g)), grad)
-        t = jnp.minimum(state.count.astype(jnp.float32), hp["iterations"])
-        decayed = (1.0 - hp["final_lr_fraction"]) * 0.5 * (1.0 + jnp.cos(jnp.pi * t / hp["iterations"])) + hp["final_lr_fraction"]
-        state = state._replace(hyperparams={**state.hyperparams, "learning_rate": hp["learning_rate"] * decayed})
-        updates, state = opt.update(grad, state, theta)
+        lr = cosine_decay(hp["learning_rate"], state.count, hp["iterations"], hp["final_lr_fraction"])
+        updates, state = opt.update(grad, with_hyperparams(state, learning_rate=lr), theta)
         return optax.apply_updates(theta, updates), state, jnp.mean(costs), gnorm, jax.tree_util.tree_map(jnp.exp, theta)
 
     return jax.jit(init), jax.jit(step)
@@ -392,14 +388,14 @@ def tune(cfg, *, plant=None, ff=None, progress: bool = False) -> TuneResult:
     t0 = time.perf_counter()
     jax.block_until_ready(per_seed.lower(theta, _step_keys(master, 0, cfg.batch)).compile())
     compile_s = time.perf_counter() - t0
-    hist = {"cost": [], "grad_norm": [], "skipped": []} | {n: [] for n in _named_gains({"log_kp": 1.0}, cfg, ff)}
+    hist = {"cost": [], "grad_norm": [], "skipped": []} | {n: [] for n in _gains_of_exp(theta, cfg, ff)}  # its keys
     t0 = time.perf_counter()
     for i in bar(range(cfg.iterations), desc="tune", unit="step", enabled=progress):
         costs, grads = per_seed(theta, _step_keys(master, i, cfg.batch))
         theta, state, value, gnorm, exp_theta = step(theta, state, costs, grads, hp)
         gnorm = float(gnorm)
-        for n, v in _named_gains(exp_theta, cfg, ff).items():
-            hist[n].append(v)
+        for n, v in _gains_of_exp(exp_theta, cfg, ff).items():
+            hist[n].append(float(v))
         hist["cost"].append(float(value))
         hist["grad_norm"].append(gnorm)
         hist["skipped"].append(int(not np.isfinite(gnorm)))
@@ -409,7 +405,7 @@ def tune(cfg, *, plant=None, ff=None, progress: bool = False) -> TuneResult:
     if skipped == cfg.iterations:
         raise SoftforceError("every gradient step was non-finite; start from smaller gains (--init-kp, --init-ki)")
     return TuneResult(
-        gains=_named_gains(jax.tree_util.tree_map(jnp.exp, theta), cfg, ff),
+        gains={k: float(v) for k, v in gains_of(theta, cfg, ff).items()},
         theta={k: float(v) for k, v in theta.items()},
         history=hist,
         rollouts=cfg.iterations * cfg.batch * ROLLOUTS_PER_GRADIENT,
