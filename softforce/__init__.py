@@ -12,7 +12,8 @@ The public API, re-exported from the modules where each concept lives:
 * the real-time loop: `OnlineController`, `save_controller`, `load_controller` (`softforce.online`);
   robots `SimulatedRobot`, `RTDERobot` (`softforce.robot`)
 
-Imported before JAX, softforce keeps XLA's C++ log to fatal errors (`softforce._startup`).
+Imported before JAX, softforce keeps XLA's C++ log to fatal errors; imported, it lowers JAX's threefry
+hash on the CPU unrolled, as on other backends (same bits, faster programs; `softforce._startup`).
 """
 
 from . import _startup
@@ -42,6 +43,8 @@ from .plants import AxisPlant, Observation, PlantParams, PlantState, describe_st
 from .robot import RTDERobot, SimulatedRobot
 from .rollout import RolloutResult, SafetyLimits, batch_axes, rollout, rollout_batch, rollout_trials, rollout_trials_batch
 from .sensors import FaultParams, SensorParams
+
+_startup.unrolled_threefry()  # same bits, faster CPU programs
 
 
 def __getattr__(name):

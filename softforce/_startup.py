@@ -27,6 +27,17 @@ JAX has started nothing here can change it any more.
   them a full pass over the whole heap: 1.0 s of a 17 s MJX compile, 11 s of each test worker's
   3.5 minutes (docs/performance.md). Nothing else changes: the same programs, the same bits.
   ``SOFTFORCE_GC_DEFAULTS=1`` keeps Python's defaults.
+* `unrolled_threefry`, called when softforce is imported, lowers JAX's threefry hash on the CPU as
+  JAX lowers it on every other backend: its five steps written out rather than a five-step loop.
+  Every random draw inside a compiled time step (sensor noise, the actor-critic's exploration, the
+  jitter of the cell's latency) was a loop nested in the step's loop; on XLA's CPU runtime each
+  step then paid each nested loop's per-iteration cost. Unrolled, a fixed-gain search on the axis
+  plant runs in about half the time and compiles in about two thirds, and an actor-critic search
+  runs about a fifth faster (docs/performance.md). The hash is integer arithmetic: the same bits
+  (tests/test_terminal.py), so only the programs' text and their cache entries differ. JAX's own
+  change of the CPU lowering (jax-ml/jax#37872, measured there the same way) is not in the jax
+  this workplace installs. It acts on the jax versions where it was checked (`VERIFIED_JAX`);
+  ``SOFTFORCE_PRNG_DEFAULTS=1`` keeps JAX's lowering.
 """
 
 from __future__ import annotations
@@ -36,7 +47,8 @@ import os
 import re
 import sys
 
-__all__ = ["CPU_FLAG", "GC_THRESHOLDS", "VERIFIED_JAXLIB", "collect_less", "configure", "fast_cpu_path"]
+__all__ = ["CPU_FLAG", "GC_THRESHOLDS", "VERIFIED_JAX", "VERIFIED_JAXLIB", "collect_less", "configure", "fast_cpu_path",
+           "unrolled_threefry"]
 
 CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
 """The XLA flag of the fast CPU path for MJX (what `softforce.plants.mjx.fast_jit` passes per compilation)."""
@@ -158,3 +170,42 @@ def collect_less(environ=None) -> bool:
     gc.freeze()
     gc.set_threshold(*GC_THRESHOLDS)
     return True
+
+
+VERIFIED_JAX = ("0.10.",)
+"""Prefixes of the jax versions whose threefry lowering `unrolled_threefry` was checked on."""
+
+
+def unrolled_threefry(environ=None, *, unrolled: bool = True) -> bool:
+    """Lower threefry on the CPU with JAX's unrolled rule (the one of its other backends); whether it is in use.
+
+    Programs lowered afterwards use it; the results are the same bits, the programs compile and run
+    faster on XLA's CPU runtime (module docstring). A program lowered before keeps its lowering.
+
+    Args:
+      environ: where to read ``SOFTFORCE_PRNG_DEFAULTS`` (``os.environ`` by default); set, nothing changes.
+      unrolled: False registers JAX's own CPU rule (the rolled loop) again.
+
+    Returns:
+      True where programs lowered from now on use the unrolled rule: False with
+      ``SOFTFORCE_PRNG_DEFAULTS``, ``unrolled=False``, or a jax that is not one of `VERIFIED_JAX`.
+
+    Examples:
+      >>> unrolled_threefry({"SOFTFORCE_PRNG_DEFAULTS": "1"})   # JAX's lowering stays as it is
+      False
+    """
+    env = os.environ if environ is None else environ
+    if unrolled and _set(env, "SOFTFORCE_PRNG_DEFAULTS"):
+        return False
+    try:
+        import jax
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as fry
+
+        if not jax.__version__.startswith(VERIFIED_JAX):
+            return False
+        prim, rule = fry.threefry2x32_p, (fry._threefry2x32_lowering_rule if unrolled else fry._threefry2x32_cpu_lowering_rule)
+    except (ImportError, AttributeError):  # another jax: its own lowering stays
+        return False
+    mlir.register_lowering(prim, rule, platform="cpu", inline=not unrolled)  # JAX's own inline choice of each rule
+    return unrolled

@@ -70,6 +70,33 @@ def test_start_up_rules(monkeypatch):
     assert len(w) == 1 and "fast_jit" in str(w[0].message) and w[0].filename == __file__
 
 
+def test_threefry_is_lowered_unrolled_on_the_cpu_with_the_same_bits():
+    """softforce's import lowers threefry on the CPU without the nested loop; draws inside a scan keep their bits."""
+    if not jax.__version__.startswith(_startup.VERIFIED_JAX):
+        pytest.skip(f"jax {jax.__version__} keeps its own threefry lowering")
+    keys = jax.random.split(jax.random.key(3), 4)
+
+    def program():  # a fresh function each time: its own trace and lowering
+        def body(k, _):
+            k, s = jax.vmap(jax.random.split, out_axes=1)(k)
+            return k, (jax.vmap(jax.random.normal)(s), jax.vmap(lambda s: jax.random.uniform(s, (3,)))(s))
+
+        return jax.jit(lambda k: jax.lax.scan(body, k, None, length=20)[1])
+
+    loops = lambda fn: fn.lower(keys).as_text().count("stablehlo.while")  # noqa: E731
+    try:
+        assert _startup.unrolled_threefry({"SOFTFORCE_PRNG_DEFAULTS": "1"}) is False
+        assert _startup.unrolled_threefry(unrolled=False) is False
+        rolled = program()
+        n_rolled, out_rolled = loops(rolled), jax.device_get(rolled(keys))
+    finally:
+        assert _startup.unrolled_threefry({}) is True
+    unrolled = program()
+    assert (n_rolled, loops(unrolled)) == (4, 1)  # the scan's loop; without the rule one more per hash (split, normal, uniform)
+    for a, b in zip(jax.tree_util.tree_leaves(out_rolled), jax.tree_util.tree_leaves(jax.device_get(unrolled(keys)))):
+        assert a.dtype == b.dtype and (a == b).all()
+
+
 @pytest.mark.e2e
 def test_collect_less_acts_once_and_keeps_the_defaults_on_request(monkeypatch):
     import gc
