@@ -212,3 +212,28 @@ def test_a_second_lock_in_the_same_process_is_refused_and_the_file_goes_with_the
     assert not (tmp_path / ".softforce.lock").exists()
     with OutputLock(tmp_path):  # free again
         pass
+
+
+def test_a_stage_record_waits_for_the_plots_before_it_and_a_failed_plot_stops_the_rest(tmp_path):
+    """`Writer`: reproduce's plots and stage records, in order; after a failure nothing later is written."""
+    import threading
+
+    from softforce.jobs.runner import Stages, Writer
+
+    def broken_plot():
+        raise RuntimeError("the plot failed")
+
+    gate = threading.Event()
+    with pytest.raises(RuntimeError, match="the plot failed"):
+        with Writer() as writer:
+            stages = Stages(tmp_path, writer=writer)
+            writer.submit(gate.wait, 30.0)  # a slow plot of the collect stage
+            stages.save("collect", {"path": "data/logs.csv", "samples": np.int64(3)})
+            assert stages.done("collect") and stages.load("collect") == {"path": "data/logs.csv", "samples": 3}
+            assert not stages.path("collect").exists()  # on disk only after the plot before it
+            gate.set()
+            writer.submit(broken_plot)
+            stages.save("train", {"test_mae": 1e-5})
+    on_disk = Stages(tmp_path)
+    assert on_disk.load("collect") == {"path": "data/logs.csv", "samples": 3}
+    assert not on_disk.done("train")  # its plot failed: a rerun trains again

@@ -60,7 +60,7 @@ from .evaluate import (
 )
 from .findings import findings, variant_entry
 from .report import summary_text, tables_markdown, write_plots
-from .runner import Stages, check_run_folder
+from .runner import Stages, Writer, check_run_folder
 from .study import (
     AC_FAITHFUL,
     AC_RANGES,
@@ -195,166 +195,175 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     check_run_folder(out, {"config.json": to_dict(cfg)}, what="a reproduce run")
     write_manifest(out, to_dict(cfg), seed=cfg.seed)
     cell.save(out / "cell.json")
-    stages = Stages(out, log=log)
-    t_start = time.time()
-    timings = stages.load("timings") if stages.done("timings") else {}
+    # One background writer draws the plots and writes the stage records, in order: a stage's plots are drawn
+    # while the next stage computes, and its record is on disk only once they are.
+    with Writer() as writer:
+        writer.submit(_import_matplotlib)  # its ~1 s import, beside collect's compile
+        stages = Stages(out, log=log, writer=writer)
+        t_start = time.time()
+        timings = stages.load("timings") if stages.done("timings") else {}
 
-    def stage(name, arrays=None):
-        if stages.done(name, arrays=arrays):
-            log(f"[{name}] done earlier, skipped")
-            return False
-        log(f"[{name}] ...")
-        timings[name] = -time.time()
-        return True
+        def stage(name, arrays=None):
+            if stages.done(name, arrays=arrays):
+                log(f"[{name}] done earlier, skipped")
+                return False
+            log(f"[{name}] ...")
+            timings[name] = -time.time()
+            return True
 
-    def finish(name, obj):
-        stages.save(name, obj)
-        timings[name] += time.time()
-        stages.save("timings", timings)
-        log(f"[{name}] finished in {timings[name]:.1f} s")
+        def finish(name, obj):
+            stages.save(name, obj)
+            timings[name] += time.time()
+            stages.save("timings", timings)  # a copy, written after the stage's record
+            log(f"[{name}] finished in {timings[name]:.1f} s")
 
-    tune_plant, eval_plant = _plant(cfg.tune_plant), _plant(cfg.eval_plant)
-    tune_keys, eval_keys = _study_keys(cfg.seed, cfg.tune_seeds, cfg.eval_seeds)
-    from ..training import TrainConfig
+        tune_plant, eval_plant = _plant(cfg.tune_plant), _plant(cfg.eval_plant)
+        tune_keys, eval_keys = _study_keys(cfg.seed, cfg.tune_seeds, cfg.eval_seeds)
+        from ..training import TrainConfig
 
-    tcfg = TrainConfig(epochs=cfg.epochs, seed=cfg.seed)
+        tcfg = TrainConfig(epochs=cfg.epochs, seed=cfg.seed)
 
-    # The searches' and the evaluation's programs depend on the shapes of collect's and train's results, not on
-    # their values: off the CPU they compile while those stages run. On a CPU, XLA runs collect and train on
-    # every core, and a compile beside them slowed them 2-3x (docs/performance.md): nothing compiles ahead.
-    trained = functools.cache(lambda model_dir: load_feedforward(out / model_dir))  # a resumed run reads the model once
-    ahead = [] if not compile_ahead else _ahead_calls(
-        cfg, cell, out, Stages(out, log=lambda _: None), tune_plant, eval_plant, tcfg, tune_keys, eval_keys, load_ff=trained)
-    with CompileAhead(ahead):
-        # 1. collect
-        if stage("collect"):
-            from .collect import CollectConfig, collect, plot_collected, write_collected
+        # The searches' and the evaluation's programs depend on the shapes of collect's and train's results, not on
+        # their values: off the CPU they compile while those stages run. On a CPU, XLA runs collect and train on
+        # every core, and a compile beside them slowed them 2-3x (docs/performance.md): nothing compiles ahead.
+        trained = functools.cache(lambda model_dir: load_feedforward(out / model_dir))  # a resumed run reads the model once
+        ahead = [] if not compile_ahead else _ahead_calls(
+            cfg, cell, out, Stages(out, log=lambda _: None), tune_plant, eval_plant, tcfg, tune_keys, eval_keys, load_ff=trained)
+        with CompileAhead(ahead):
+            # 1. collect
+            if stage("collect"):
+                from .collect import CollectConfig, collect, plot_collected, write_collected
 
-            ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant, cell=cfg.cell)
-            logs = collect(ccfg, progress=progress)
-            path = write_collected(out / "data", logs, ccfg)
-            plot_collected(out / "data", logs, path)  # data/tracking.png, data/hysteresis.png
-            finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
-                               "contact_lost_fraction": float(logs["contact_lost"].mean())})
-        data_path = out / stages.load("collect")["path"]
+                ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant, cell=cfg.cell)
+                logs = collect(ccfg, progress=progress)
+                path = write_collected(out / "data", logs, ccfg)
+                writer.submit(plot_collected, out / "data", logs, path)  # data/tracking.png, data/hysteresis.png, drawn while train runs
+                finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
+                                   "contact_lost_fraction": float(logs["contact_lost"].mean())})
+            data_path = out / stages.load("collect")["path"]
 
-        # 2. train
-        if stage("train"):
-            from .train import run_train
+            # 2. train
+            if stage("train"):
+                from .train import run_train
 
-            summary = run_train([data_path], out / "train", tcfg, progress=progress,
-                                keep_worse=True)  # the study's model, whatever its quality: results.json reports it
-            m = summary["metrics"]
-            finish("train", {"test_mae": float(m["test_mae_mps"]), "test_max_abs_error": float(m["test_max_abs_error_mps"]),
-                             "model_dir": str(Path(summary["model_dir"]).resolve().relative_to(out.resolve()))})
-    model_info = stages.load("train")
-    ff = trained(model_info["model_dir"])
+                summary = run_train([data_path], out / "train", tcfg, progress=progress, draw=writer.submit,
+                                    keep_worse=True)  # the study's model, whatever its quality: results.json reports it
+                m = summary["metrics"]
+                finish("train", {"test_mae": float(m["test_mae_mps"]), "test_max_abs_error": float(m["test_max_abs_error_mps"]),
+                                 "model_dir": str(Path(summary["model_dir"]).resolve().relative_to(out.resolve()))})
+        model_info = stages.load("train")
+        ff = trained(model_info["model_dir"])
 
-    # 3. tune the fixed-gain controllers: one batched call per controller, shape and search range
-    if stage("tune"):
-        search = fixed_cases_fn(tune_plant, cell, False, True)
-        compile_together(_tune_calls(cfg, cell, stages, tune_plant, ff, tune_keys))  # both searches; a no-op if compiled ahead
-        best = {}
-        jobs = [(n, sh) for n in FIXED_GAIN for sh in SHAPES]
-        for name, shape in (tqdm(jobs, desc="tune", unit="search") if progress else jobs):
-            best[f"{name}/{shape}"] = _tune_gains(search, name, shape, cfg.n_candidates, ff, tune_keys)
-        finish("tune", best)
-    gains = stages.load("tune")
+        # 3. tune the fixed-gain controllers: one batched call per controller, shape and search range
+        if stage("tune"):
+            search = fixed_cases_fn(tune_plant, cell, False, True)
+            compile_together(_tune_calls(cfg, cell, stages, tune_plant, ff, tune_keys))  # both searches; a no-op if compiled ahead
+            best = {}
+            jobs = [(n, sh) for n in FIXED_GAIN for sh in SHAPES]
+            for name, shape in (tqdm(jobs, desc="tune", unit="search") if progress else jobs):
+                best[f"{name}/{shape}"] = _tune_gains(search, name, shape, cfg.n_candidates, ff, tune_keys)
+            finish("tune", best)
+        gains = stages.load("tune")
 
-    # 4. tune the actor-critic: one batched call per shape
-    if stage("tune_ac"):
-        best = {}
-        search = ac_cases_fn(tune_plant, cell, cfg.ac_train_trials, False, True)
-        for shape in (tqdm(SHAPES, desc="tune AC", unit="search") if progress else SHAPES):
-            c = ac_candidates(cfg.n_candidates, cfg.seed + (0 if shape == "sinusoid" else 1))
-            scores, _, _ = search(*_ac_search_args(shape, c, tune_keys))
-            costs = cost(host_scores(scores, shape, 0, cfg.n_candidates))
-            i = int(np.argmin(costs))
-            best[shape] = {k: float(v[i]) for k, v in c.items()} | {"cost": float(costs[i]), "candidates": int(len(costs))}
-        finish("tune_ac", best)
-    ac_best = stages.load("tune_ac")
+        # 4. tune the actor-critic: one batched call per shape
+        if stage("tune_ac"):
+            best = {}
+            search = ac_cases_fn(tune_plant, cell, cfg.ac_train_trials, False, True)
+            for shape in (tqdm(SHAPES, desc="tune AC", unit="search") if progress else SHAPES):
+                c = ac_candidates(cfg.n_candidates, cfg.seed + (0 if shape == "sinusoid" else 1))
+                scores, _, _ = search(*_ac_search_args(shape, c, tune_keys))
+                costs = cost(host_scores(scores, shape, 0, cfg.n_candidates))
+                i = int(np.argmin(costs))
+                best[shape] = {k: float(v[i]) for k, v in c.items()} | {"cost": float(costs[i]), "candidates": int(len(costs))}
+            finish("tune_ac", best)
+        ac_best = stages.load("tune_ac")
 
-    # 5. evaluate on held-out seeds, old and new references, gains unchanged
-    traces_path = out / "stages" / "traces.npz"
-    if stage("evaluate", arrays="traces"):
-        res, arrays = {}, {}
-        fixed, ac, settings, programs = _evaluate_calls(cfg, cell, eval_plant, gains, ac_best, ff, eval_keys)
-        if progress:
-            log(f"[evaluate] {len(fixed)} fixed-gain and {len(ac)} actor-critic cases x {cfg.eval_seeds} seeds on {cfg.eval_plant}")
-        compile_together(programs.values())  # on a CPU, here in parallel; elsewhere compiled ahead already (a no-op)
-        run = {name: fn(*args) for name, (fn, args) in programs.items()}
-        (f_scores, f_trace), (a_scores, a_trace, a_curve) = run["fixed"], run["ac"]
-        cases = [(case, f_scores, f_trace, i) for i, case in enumerate(fixed)] + [(case, a_scores, a_trace, i) for i, case in enumerate(ac)]
-        variants = {}
-        for (name, shape, which), scores, trace, i in cases:
-            entry = _entry(host_scores(scores, shape, i, i + 1), shape, cfg.eval_seeds)
-            if name in settings:
-                entry["learning_curve_mse"] = [float(v) for v in np.asarray(a_curve[i]).mean(axis=0)]
-                variants.setdefault(name, {}).setdefault(shape, {})[which] = entry
-                if name != "faithful":
-                    continue
-                name = "AC"
-            res.setdefault(shape, {}).setdefault(which, {})[name] = entry
-            tag = f"{name}|{shape}|{which}"
-            for field, suffix in (("force_n", "force"), ("force_ref_n", "ref"), ("v_cmd_mps", "v"), ("stopped", "stopped"),
-                                  ("contact", "contact")):
-                arrays[f"{tag}|{suffix}"] = np.asarray(getattr(trace, field))[i]
-        res["ac_variants"] = {v: variant_entry(variants[v], departures) for v, departures in
-                              (("faithful", []), ("searched", ["learning rates and exploration searched over AC_RANGES"]))}
-        trial, failed = run["check"]
-        # Fresh rollouts of the same PI on the same keys: the evaluation's PI row.
-        trial_mean, fresh = np.asarray(trial).mean(axis=0), np.asarray(res["sinusoid"]["old"]["PI"]["mse_seeds"])
-        spread = 2.0 * fresh.std() + 1e-3 * fresh.mean()
-        res["protocol_check"] = {"PI": {
-            "trial_mse": [float(v) for v in trial_mean], "fresh_mse": float(fresh.mean()), "fresh_mse_std": float(fresh.std()),
-            "failed_trials": [int(v) for v in np.asarray(failed).sum(axis=0)],
-            "within_spread": bool(np.all(np.abs(trial_mean - fresh.mean()) <= spread)),
-            "rest_between_trials_s": cell.rest_between_trials_s}}
-        atomic_write_npz(traces_path, arrays, compressed=True)
-        finish("evaluate", res)
-    res = stages.load("evaluate")
+        # 5. evaluate on held-out seeds, old and new references, gains unchanged
+        traces_path = out / "stages" / "traces.npz"
+        if stage("evaluate", arrays="traces"):
+            res, arrays = {}, {}
+            fixed, ac, settings, programs = _evaluate_calls(cfg, cell, eval_plant, gains, ac_best, ff, eval_keys)
+            if progress:
+                log(f"[evaluate] {len(fixed)} fixed-gain and {len(ac)} actor-critic cases x {cfg.eval_seeds} seeds on {cfg.eval_plant}")
+            compile_together(programs.values())  # on a CPU, here in parallel; elsewhere compiled ahead already (a no-op)
+            run = {name: fn(*args) for name, (fn, args) in programs.items()}
+            (f_scores, f_trace), (a_scores, a_trace, a_curve) = run["fixed"], run["ac"]
+            cases = [(case, f_scores, f_trace, i) for i, case in enumerate(fixed)] + [(case, a_scores, a_trace, i) for i, case in enumerate(ac)]
+            variants = {}
+            for (name, shape, which), scores, trace, i in cases:
+                entry = _entry(host_scores(scores, shape, i, i + 1), shape, cfg.eval_seeds)
+                if name in settings:
+                    entry["learning_curve_mse"] = [float(v) for v in np.asarray(a_curve[i]).mean(axis=0)]
+                    variants.setdefault(name, {}).setdefault(shape, {})[which] = entry
+                    if name != "faithful":
+                        continue
+                    name = "AC"
+                res.setdefault(shape, {}).setdefault(which, {})[name] = entry
+                tag = f"{name}|{shape}|{which}"
+                for field, suffix in (("force_n", "force"), ("force_ref_n", "ref"), ("v_cmd_mps", "v"), ("stopped", "stopped"),
+                                      ("contact", "contact")):
+                    arrays[f"{tag}|{suffix}"] = np.asarray(getattr(trace, field))[i]
+            res["ac_variants"] = {v: variant_entry(variants[v], departures) for v, departures in
+                                  (("faithful", []), ("searched", ["learning rates and exploration searched over AC_RANGES"]))}
+            trial, failed = run["check"]
+            # Fresh rollouts of the same PI on the same keys: the evaluation's PI row.
+            trial_mean, fresh = np.asarray(trial).mean(axis=0), np.asarray(res["sinusoid"]["old"]["PI"]["mse_seeds"])
+            spread = 2.0 * fresh.std() + 1e-3 * fresh.mean()
+            res["protocol_check"] = {"PI": {
+                "trial_mse": [float(v) for v in trial_mean], "fresh_mse": float(fresh.mean()), "fresh_mse_std": float(fresh.std()),
+                "failed_trials": [int(v) for v in np.asarray(failed).sum(axis=0)],
+                "within_spread": bool(np.all(np.abs(trial_mean - fresh.mean()) <= spread)),
+                "rest_between_trials_s": cell.rest_between_trials_s}}
+            atomic_write_npz(traces_path, arrays, compressed=True)
+            finish("evaluate", res)
+        res = stages.load("evaluate")
 
-    # 6. report
-    from .._version import __version__
+        # 6. report
+        from .._version import __version__
 
-    results = {
-        "sinusoid": {w: {c: res["sinusoid"][w][c] for c in CONTROLLERS} for w in WHICH},
-        "step": {w: {c: res["step"][w][c] for c in CONTROLLERS} for w in WHICH},
-        "protocol_check": res["protocol_check"],
-        "ac_variants": res["ac_variants"],
-        "cell": cell.to_dict(),
-        "model": model_info,
-        "plant": cfg.eval_plant,
-        "tune_plant": cfg.tune_plant,
-        "seeds": cfg.eval_seeds,
-        "softforce_version": __version__,
-        "gains": gains,
-        "actor_critic": ac_best,
-        "scale": cfg.scale,
-        "timings_s": timings,
-    }
-    results["findings"] = findings(results)
-    atomic_write_json(out / "results.json", results)
-    atomic_write_text(out / "tables.md", tables_markdown(results))
-    write_plots(out, results, stages.load_arrays("traces", required=True))
-    # Every tuned controller, ready for softforce.online.load_controller (docs/robot.md). The
-    # actor-critic carries its tuned hyperparameters; its weights start at zero and learn online.
-    from ..online import save_controller
+        results = {
+            "sinusoid": {w: {c: res["sinusoid"][w][c] for c in CONTROLLERS} for w in WHICH},
+            "step": {w: {c: res["step"][w][c] for c in CONTROLLERS} for w in WHICH},
+            "protocol_check": res["protocol_check"],
+            "ac_variants": res["ac_variants"],
+            "cell": cell.to_dict(),
+            "model": model_info,
+            "plant": cfg.eval_plant,
+            "tune_plant": cfg.tune_plant,
+            "seeds": cfg.eval_seeds,
+            "softforce_version": __version__,
+            "gains": gains,
+            "actor_critic": ac_best,
+            "scale": cfg.scale,
+            "timings_s": timings,
+        }
+        results["findings"] = findings(results)
+        atomic_write_json(out / "results.json", results)
+        atomic_write_text(out / "tables.md", tables_markdown(results))
+        writer.submit(write_plots, out, results, stages.load_arrays("traces", required=True))  # drawn while the controllers are saved
+        # Every tuned controller, ready for softforce.online.load_controller (docs/robot.md). The
+        # actor-critic carries its tuned hyperparameters; its weights start at zero and learn online.
+        from ..online import save_controller
 
-    for shape in SHAPES:
-        for name in FIXED_GAIN:
-            g = gains[f"{name}/{shape}"]
-            ctrl, params = make_controller(name, g["kp_mps_per_n"], g["ki_mps_per_ns"], ff)
-            save_controller(out / "controllers" / f"{name.replace('+', '_')}_{shape}", ctrl, params,
-                            meta={"tuned_on": f"{shape} (old)", "tune_plant": cfg.tune_plant, "cell": cell.name, "cost": g["cost"]})
-        for variant, hyper in (("faithful", AC_FAITHFUL[shape]), ("searched", ac_best[shape])):
-            ctrl, params = make_controller("AC", ac=hyper, shape=shape)
-            save_controller(out / "controllers" / f"AC_{variant}_{shape}", ctrl, params,
-                            meta={"variant": variant, "tuned_on": f"{shape} (old)", "tune_plant": cfg.tune_plant, "cell": cell.name,
-                                  "train_episodes_before_evaluation": cfg.ac_train_trials})
+        for shape in SHAPES:
+            for name in FIXED_GAIN:
+                g = gains[f"{name}/{shape}"]
+                ctrl, params = make_controller(name, g["kp_mps_per_n"], g["ki_mps_per_ns"], ff)
+                save_controller(out / "controllers" / f"{name.replace('+', '_')}_{shape}", ctrl, params,
+                                meta={"tuned_on": f"{shape} (old)", "tune_plant": cfg.tune_plant, "cell": cell.name, "cost": g["cost"]})
+            for variant, hyper in (("faithful", AC_FAITHFUL[shape]), ("searched", ac_best[shape])):
+                ctrl, params = make_controller("AC", ac=hyper, shape=shape)
+                save_controller(out / "controllers" / f"AC_{variant}_{shape}", ctrl, params,
+                                meta={"variant": variant, "tuned_on": f"{shape} (old)", "tune_plant": cfg.tune_plant, "cell": cell.name,
+                                      "train_episodes_before_evaluation": cfg.ac_train_trials})
     log(summary_text(results))
     log(f"total {time.time() - t_start:.1f} s this run; outputs in {out}/ (results.json, tables.md, *.png, controllers/)")
     return results
+
+
+def _import_matplotlib() -> None:
+    from matplotlib.backends import backend_agg  # noqa: F401
+    from matplotlib import figure  # noqa: F401
 
 
 def _evaluate_calls(cfg, cell, plant, gains, ac_best, ff, keys):

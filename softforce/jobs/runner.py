@@ -10,7 +10,9 @@ refuses a folder that holds another run's configuration. When every chunk is the
 
 `Stages` is the same idea for a job made of named steps (`softforce.jobs.reproduce`, the
 actor-critic training of `softforce.jobs.robustness`): one ``DIR/stages/<name>.json`` (or
-``.npz``) per finished stage; a damaged one is reported in one line and done again.
+``.npz``) per finished stage; a damaged one is reported in one line and done again. Given a
+`Writer`, the stage records are written by its background thread after the plots handed to it
+before them, so a job draws one stage's plots while its next stage computes.
 
 With several JAX processes (``jax.distributed``), every process computes its share of each
 chunk, process 0 decides which chunks are left and is the only one that writes.
@@ -41,7 +43,9 @@ import io
 import json
 import math
 import os
+import threading
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +67,7 @@ from ..plants.base import STATUS_PROTECTIVE_STOP, describe_status
 __all__ = [
     "ChunkPlan",
     "Stages",
+    "Writer",
     "assemble",
     "check_run_folder",
     "check_run_file",
@@ -442,6 +447,90 @@ def read_results(path) -> dict[str, np.ndarray]:
     return cols
 
 
+class Writer:
+    """A job's plots and stage records, written one at a time, in the order given, by a background thread.
+
+    Drawing a PNG is 0.2-1 s of Python (matplotlib); while a stage runs its XLA programs the interpreter
+    is free (XLA releases it), so a job that hands its plots to a `Writer` draws them while its next stage
+    computes. A stage record submitted after its stage's plots (`Stages` with a writer) reaches the disk
+    only once they have: a run stopped before then does that stage again on its rerun. After a task
+    fails, the tasks queued behind it are skipped, and the failure is raised again by the next
+    `submit`, by `wait` and on leaving the ``with``, which waits for every task (also when the block
+    raised: nothing is left half-written).
+
+    Args:
+      background: False runs each task at once in the caller's thread (the same files, in the same order).
+
+    Examples:
+      >>> done = []
+      >>> with Writer() as writer:
+      ...     writer.submit(done.append, "plot")
+      ...     writer.submit(done.append, "record")
+      >>> done
+      ['plot', 'record']
+    """
+
+    def __init__(self, *, background: bool = True):
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="softforce-writer") if background else None
+        self._futures: list[Future] = []
+        self._lock = threading.Lock()
+        self._failed = False
+
+    def submit(self, fn: Callable, *args, **kwargs) -> None:
+        """Queue ``fn(*args, **kwargs)`` after the tasks before it; raises an earlier task's failure first."""
+        self._raise_failed()
+        if self._pool is None:
+            fn(*args, **kwargs)
+            return
+        with self._lock:
+            self._futures.append(self._pool.submit(self._run, fn, args, kwargs))
+
+    def _run(self, fn, args, kwargs) -> None:
+        if self._failed:
+            return  # after a failure nothing more is written: a later stage's record would claim what is not there
+        try:
+            fn(*args, **kwargs)
+        except BaseException:
+            self._failed = True
+            raise
+
+    def _raise_failed(self) -> None:
+        with self._lock:
+            done = [f for f in self._futures if f.done()]
+            self._futures = [f for f in self._futures if not f.done()]
+        for f in done:
+            f.result()
+
+    def wait(self) -> None:
+        """Block until every queued task has run; raises the first failure."""
+        with self._lock:
+            futures, self._futures = self._futures, []
+        error = None
+        for f in futures:
+            try:
+                f.result()
+            except BaseException as e:  # noqa: BLE001 - the first one is raised once all have run
+                error = error or e
+        if error is not None:
+            raise error
+
+    def __enter__(self) -> "Writer":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            if exc_type is None:
+                self.wait()
+            else:
+                try:
+                    self.wait()
+                except BaseException:  # noqa: BLE001, S110 - the block's own error is the one to raise
+                    pass
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True)
+
+
 class Stages:
     """The finished stages of a job: ``DIR/stages/<name>.json`` (a JSON result) or ``.npz`` (arrays).
 
@@ -453,6 +542,8 @@ class Stages:
     Args:
       out: the job's output folder.
       log: where the one-line messages go.
+      writer: a `Writer` that writes the records of `save` (after what was handed to it before);
+        until then `done` and `load` answer from memory. None: `save` writes at once.
 
     Examples:
       >>> import pathlib, tempfile
@@ -468,9 +559,11 @@ class Stages:
       False
     """
 
-    def __init__(self, out: str | os.PathLike, *, log: Callable[[str], object] = print):
+    def __init__(self, out: str | os.PathLike, *, log: Callable[[str], object] = print, writer: Writer | None = None):
         self.dir = Path(out) / "stages"
         self._log = log
+        self._writer = writer
+        self._pending: dict[str, object] = {}
 
     def path(self, name: str, suffix: str = ".json") -> Path:
         """The file of stage `name`."""
@@ -493,13 +586,14 @@ class Stages:
           arrays: the stage's arrays (``stages/<arrays>.npz``, written before its JSON), which must
             read back too: a missing or damaged one is reported and the stage is done again.
         """
-        try:
-            self._read(name)
-        except FileNotFoundError:
-            return False
-        except UsageError as e:
-            self._log(f"{e}; doing the stage again")
-            return False
+        if name not in self._pending:
+            try:
+                self._read(name)
+            except FileNotFoundError:
+                return False
+            except UsageError as e:
+                self._log(f"{e}; doing the stage again")
+                return False
         return arrays is None or self._read_arrays(arrays, None, name) is not None
 
     def load(self, name: str):
@@ -508,14 +602,26 @@ class Stages:
         Raises:
           UsageError: the stage has not run, or its file is damaged (one line naming it).
         """
+        if name in self._pending:
+            return json.loads(json.dumps(self._pending[name]))
         try:
             return self._read(name)
         except FileNotFoundError:
             raise UsageError(f"[{name}] stage not done: {self.path(name)} is missing; run the job again") from None
 
     def save(self, name: str, obj) -> None:
-        """Record stage `name` as done with its JSON-ready result `obj`."""
-        atomic_write_json(self.path(name), obj)
+        """Record stage `name` as done with its JSON-ready result `obj` (through the writer, if any: in its order)."""
+        if self._writer is None:
+            atomic_write_json(self.path(name), obj)
+            return
+        self._pending[name] = obj = json.loads(json.dumps(obj, default=_json_default))  # as it will read back
+
+        def write():
+            atomic_write_json(self.path(name), obj)
+            if self._pending.get(name) is obj:
+                del self._pending[name]
+
+        self._writer.submit(write)
 
     def load_arrays(self, name: str, keys: Sequence[str] | None = None, *, required: bool = False) -> dict[str, np.ndarray] | None:
         """The arrays of stage `name` (``.npz``; `keys`, or all), or None when missing or damaged (then done again).

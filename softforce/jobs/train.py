@@ -48,7 +48,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import jax
@@ -178,6 +178,7 @@ def run_train(
     plots: bool = True,
     overwrite: bool | None = None,
     keep_worse: bool = False,
+    draw: Callable | None = None,
 ) -> dict:
     """Train the sponge model on logs and write the checkpoint, history, metrics and plots.
 
@@ -198,6 +199,8 @@ def run_train(
         the command line's ``--overwrite``.
       keep_worse: keep a model that fails against the persistence baseline (see the module
         docstring) instead of failing.
+      draw: how the plots are drawn, ``draw(fn, *args)`` (`softforce.jobs.runner.Writer.submit`: in the
+        background); None draws them before returning.
 
     Returns:
       A summary dict: out_dir, model_dir (None when the model was not kept), metrics (as in
@@ -297,7 +300,7 @@ def run_train(
         _write_history(out_dir / "history.csv", history)
         _io.atomic_write_json(out_dir / "metrics.json", metrics)
         if plots:
-            _plots(out_dir, model, ds, history)
+            (draw or _call)(_plots, out_dir, model, ds, history)
         _io.write_manifest(out_dir, manifest, seed=config.seed)
     if verdict == "failed" and not keep_worse:
         kept = "metrics.json, history.csv and the plots are" if plots else "metrics.json and history.csv are"
@@ -311,6 +314,10 @@ def run_train(
         "epochs": config.epochs,
         "wall_s": time.time() - t_start,
     }
+
+
+def _call(fn, *args):
+    fn(*args)
 
 
 def _continues(name: str, old, new) -> bool:
