@@ -120,13 +120,53 @@ def _check_design(cutoff_hz, sample_rate_hz, order):
 _MAX_CONDITIONING = 1e-5
 
 
+def _poly(roots: np.ndarray) -> np.ndarray:
+    """The monic polynomial of `roots` (``np.poly``, 1-D; real when the roots are conjugate pairs)."""
+    a = np.ones((1,), dtype=roots.dtype)
+    one = np.ones_like(roots[0])
+    for root in roots:
+        a = np.convolve(a, np.stack((one, -root)), mode="full")
+    if np.iscomplexobj(a):
+        r = np.asarray(roots, dtype=np.complex128)
+        if np.all(np.sort(np.imag(r)) == np.sort(np.imag(np.conj(r)))):
+            a = np.real(a).copy()
+    return a
+
+
+def _butter(order: int, cutoff_hz: float, sample_rate_hz: float):
+    """A digital Butterworth low-pass: ``(poles, b, a)``, the same bits as ``scipy.signal.butter``.
+
+    The analog prototype's poles, the pre-warped bilinear transform and the expansion into a
+    transfer function, in scipy's operations and order (`scipy.signal.iirfilter`), so that a
+    design costs no ``scipy.signal`` import (about 1 s); tests/test_signal.py checks the bits.
+    """
+    wn = np.asarray(cutoff_hz, dtype=np.float64) / (float(sample_rate_hz) / 2)
+    m = np.arange(-order + 1, order, 2, dtype=np.float64)
+    p = -np.exp(1j * np.pi * m / (2 * order))  # the middle pole exactly real
+    fs = 2.0
+    wo = float(2 * fs * np.tan(np.pi * wn / fs))
+    p, k = wo * p, 1.0 * wo**order
+    fs2 = 2.0 * fs
+    poles = (fs2 + p) / (fs2 - p)
+    zeros = -np.ones(order)
+    k = k * np.real(np.prod(fs2 - np.asarray([], dtype=np.float64)) / np.prod(fs2 - p))
+    b = np.multiply(np.atleast_1d(np.asarray(k, dtype=np.float64)), _poly(zeros))
+    return poles, b, np.atleast_1d(_poly(poles))
+
+
+def _lfilter_zi(b: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """The steady-state initial delays of a step (``scipy.signal.lfilter_zi``, for ``a[0] == 1``, equal lengths)."""
+    n = a.shape[0]
+    companion = np.zeros((n - 1, n - 1))
+    companion[0, :] = -a[1:] / (1.0 * a[0:1])
+    companion[np.arange(1, n - 1), np.arange(0, n - 2)] = 1
+    return np.linalg.solve(np.eye(n - 1) - companion.T, b[1:] - a[1:] * b[0])
+
+
 @functools.lru_cache(maxsize=256)
 def _conditioning(cutoff_hz: float, sample_rate_hz: float, order: int) -> float:
     """Pole error of the (b, a) realisation relative to the poles' distance to the unit circle."""
-    import scipy.signal
-
-    _, poles, _ = scipy.signal.butter(order, cutoff_hz, btype="low", fs=sample_rate_hz, output="zpk")
-    _, a = scipy.signal.butter(order, cutoff_hz, btype="low", fs=sample_rate_hz)
+    poles, _, a = _butter(order, cutoff_hz, sample_rate_hz)
     roots = np.roots(a)
     err = max(float(np.min(np.abs(roots - p))) for p in poles)
     margin = float(np.min(1.0 - np.abs(poles)))
@@ -135,16 +175,14 @@ def _conditioning(cutoff_hz: float, sample_rate_hz: float, order: int) -> float:
 
 @functools.lru_cache(maxsize=64)
 def _design(cutoff_hz: float, sample_rate_hz: float, order: int):
-    import scipy.signal
-
-    b, a = scipy.signal.butter(order, cutoff_hz, btype="low", fs=sample_rate_hz)
+    _, b, a = _butter(order, cutoff_hz, sample_rate_hz)
     b, a = b / a[0], a / a[0]
-    zi = scipy.signal.lfilter_zi(b, a)
+    zi = _lfilter_zi(b, a)
     return np.asarray(b, float), np.asarray(a, float), np.asarray(zi, float)
 
 
 def butterworth_coeffs(cutoff_hz: float, sample_rate_hz: float, order: int = 2) -> ButterworthCoeffs:
-    """Design a digital Butterworth low-pass with ``scipy.signal.butter``.
+    """Design a digital Butterworth low-pass: ``scipy.signal.butter``'s coefficients, bit for bit.
 
     Args:
       cutoff_hz: -3 dB frequency (Hz), in (0, sample_rate_hz / 2) exclusive.

@@ -36,6 +36,23 @@ def _rel(y, ref):
     return float(np.max(np.abs(np.asarray(y) - ref)) / np.max(np.abs(ref)))
 
 
+@pytest.mark.parametrize("fs", [50.0, FS, 1000.0])
+def test_design_is_scipys_bit_for_bit(fs):
+    """The NumPy design (no scipy.signal import at run time) gives scipy's butter and lfilter_zi exactly."""
+    from softforce.signal import _butter, _design, _lfilter_zi
+
+    for order in range(1, 9):
+        for cutoff in np.geomspace(0.02, 0.45 * fs, 9):
+            b, a = scipy.signal.butter(order, cutoff, btype="low", fs=fs)
+            _, poles, _ = scipy.signal.butter(order, cutoff, btype="low", fs=fs, output="zpk")
+            p2, b2, a2 = _butter(order, float(cutoff), fs)
+            assert np.array_equal(b2, b) and np.array_equal(a2, a) and np.array_equal(p2, poles), (order, cutoff)
+            bn, an = b / a[0], a / a[0]
+            assert np.array_equal(_lfilter_zi(bn, an), scipy.signal.lfilter_zi(bn, an)), (order, cutoff)
+    b, a, zi = _design(0.5, FS, 2)
+    assert [x.dtype for x in (b, a, zi)] == [np.float64] * 3
+
+
 @pytest.mark.parametrize("order,cutoff", CASES)
 def test_causal_matches_lfilter(x64, order, cutoff):
     x = _signal((2, 3, 700))
