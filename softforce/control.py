@@ -47,6 +47,8 @@ __all__ = [
     "ActorCriticParams",
     "ActorCriticController",
     "rbf_features",
+    "EitherParams",
+    "EitherController",
     "CONTROL_DT_S",
 ]
 
@@ -632,3 +634,68 @@ class ActorCriticController(Controller):
         check_range("ActorCriticParams.lr_boost", params.lr_boost, 1.0, None)
         check_range("ActorCriticParams.decay_samples", params.decay_samples, 0.0, None, low_inclusive=False)
         check_range("ActorCriticParams.learn", params.learn, 0.0, 1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Two kinds in one batch
+
+
+@struct.dataclass
+class EitherParams:
+    """Parameters of an `EitherController`: both controllers' and which one drives.
+
+    Attributes:
+      first: the first controller's parameters.
+      second: the second controller's parameters.
+      use_second: True where the second controller's command is sent (bool; one per environment
+        of a batch).
+    """
+
+    first: object
+    second: object
+    use_second: jax.Array = False
+
+
+@dataclasses.dataclass(frozen=True)
+class EitherController(Controller):
+    """One of two controllers per environment: a batch of two kinds (an actor-critic and a PI) as one rollout.
+
+    Both controllers run every sample and keep their own state; `EitherParams.use_second` picks
+    whose command is sent. Each environment's numbers are those of its own controller alone (the
+    other one's state never reaches it), so one time loop on a device serves both kinds, where
+    two rollouts would run two loops one after the other.
+
+    Attributes:
+      first: a controller.
+      second: another controller.
+
+    Examples:
+      >>> import jax, jax.numpy as jnp
+      >>> ctrl = EitherController(PController(), PIController())
+      >>> params = EitherParams(PParams(1e-3), PIParams(1e-3, 1.0), use_second=jnp.asarray([False, True]))
+      >>> states = jax.vmap(ctrl.init, in_axes=(EitherParams(None, None, 0), None))(params, jax.random.key(0))
+      >>> inp = ControlInput.of(force_n=1.0, force_ref_n=3.0)
+      >>> _, v = jax.vmap(ctrl.step, in_axes=(EitherParams(None, None, 0), 0, None))(params, states, inp)
+      >>> [round(float(x), 6) for x in v]  # P: 1e-3 * 2; PI: 1e-3 * 2 + 1.0 * 2 * 0.008
+      [0.002, 0.018]
+    """
+
+    first: Controller
+    second: Controller
+
+    name = "either"
+
+    def init(self, params: EitherParams, key):
+        return self.first.init(params.first, key), self.second.init(params.second, key)
+
+    def step(self, params: EitherParams, state, inp):
+        s1, v1 = self.first.step(params.first, state[0], inp)
+        s2, v2 = self.second.step(params.second, state[1], inp)
+        return (s1, s2), jnp.where(params.use_second, v2, v1)
+
+    def new_trial(self, params: EitherParams, state, key):
+        return self.first.new_trial(params.first, state[0], key), self.second.new_trial(params.second, state[1], key)
+
+    def validate(self, params: EitherParams) -> None:
+        self.first.validate(params.first)
+        self.second.validate(params.second)

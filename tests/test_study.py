@@ -211,7 +211,7 @@ def test_the_compiled_ahead_calls_are_the_calls_reproduce_makes(tiny_study, tmp_
     ff = load_feedforward(tiny_study / done.load("train")["model_dir"])
     real = rp._tune_calls(cfg, cell, Stages(tmp_path), plant, ff, tune_keys)  # both searches, as in the tune stage
     real += list(rp._evaluate_calls(cfg, cell, plant, done.load("tune"), done.load("tune_ac"), ff, eval_keys)[3].values())
-    assert len(ahead) == len(real) == 5
+    assert len(ahead) == len(real) == 4
 
     def avals(args):
         leaves, treedef = jax.tree_util.tree_flatten(args)
@@ -245,3 +245,29 @@ def test_a_run_that_compiles_ahead_gives_the_same_bits(tiny_study, tmp_path):
         r.pop("timings_s")
     assert res == want
     assert (tmp_path / "run" / "stages" / "traces.npz").read_bytes() == (tiny_study / "stages" / "traces.npz").read_bytes()
+
+
+def test_the_actor_critic_and_the_protocol_check_in_one_time_loop_keep_their_numbers():
+    """`ac_and_check_fn` (reproduce's evaluation: one multi-trial loop for both kinds) against the two programs
+    it replaces: the same traces, scores and failures bit for bit, the episodes' MSEs to float32 rounding;
+    also with more check trials than actor-critic episodes (the actor-critic's scored episode is then not the last)."""
+    from softforce.jobs.evaluate import ac_and_check_fn, ac_candidate_arrays, ac_cases_fn, protocol_check_fn, stack_refs
+    from softforce.jobs.study import AC_FAITHFUL, AC_RANGES
+
+    plant, cell, keys = sf.AxisPlant(), load_cell("study"), _protocol_keys()[:2]
+    refs = {sh: tr.study_force_reference(sh, "old") for sh in ("sinusoid", "step")}  # whole episodes: the step scores read the onsets
+    c = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *[
+        ac_candidate_arrays(sh, {k: np.asarray([v]) for k, v in AC_FAITHFUL[sh].items() if k in AC_RANGES}) for sh in refs])
+    train, scored = stack_refs(list(refs.values())), stack_refs([refs["step"], refs["sinusoid"]])
+    kp, ki = jnp.asarray(KP), jnp.asarray(KI)
+    n_train = 1  # two episodes, three check trials
+    scores, trace, curve = ac_cases_fn(plant, cell, n_train, True)(c, train, scored, keys)
+    trial_mse, trial_failed = protocol_check_fn(plant, cell, TRIALS)(kp, ki, refs["sinusoid"], keys)
+    m_scores, m_trace, m_curve, m_trial, m_failed = ac_and_check_fn(plant, cell, n_train, TRIALS, True)(
+        c, train, scored, keys, kp, ki, refs["sinusoid"])
+    for a, b in zip(jax.tree_util.tree_leaves(jax.device_get((scores, trace, trial_failed))),
+                    jax.tree_util.tree_leaves(jax.device_get((m_scores, m_trace, m_failed)))):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(np.asarray(m_curve), np.asarray(curve), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(m_trial), np.asarray(trial_mse), rtol=1e-6)
+    assert np.asarray(m_curve).shape == (2, 2, n_train + 1) and np.asarray(m_trial).shape == (2, TRIALS)

@@ -28,12 +28,13 @@ import numpy as np
 
 from .. import metrics as metrics_lib
 from .. import trajectories as tr
-from ..control import ActorCriticController, FeedforwardParams, FeedforwardPIController, PIController, PIParams
+from ..control import (ActorCriticController, EitherController, EitherParams, FeedforwardParams, FeedforwardPIController,
+                       PIController, PIParams)
 from ..jit import BoundJit, fast_jit
 from ..rollout import batch_axes, rollout_batch, rollout_trials_batch
 from .study import AC_RANGES, AC_STUDY, FAILED_COST, FF_CONTROLLERS, ac_params
 
-__all__ = ["fixed_cases_fn", "ac_cases_fn", "protocol_check_fn", "fixed_case_arrays", "ac_candidate_arrays",
+__all__ = ["fixed_cases_fn", "ac_cases_fn", "protocol_check_fn", "ac_and_check_fn", "fixed_case_arrays", "ac_candidate_arrays",
            "stack_refs", "host_scores", "cost", "AC_BATCHED"]
 
 AC_BATCHED = ("actor_lr", "critic_lr", "lam", "explore_std_mps", "explore_std_init_mps", "q11", "q22", "r")
@@ -180,6 +181,63 @@ def _protocol_program(plant, rest_s: float, n_trials: int):
         return jnp.mean((multi.trace.force_n - multi.trace.force_ref_n) ** 2, axis=-1), multi.status != 0
 
     return fast_jit(check)
+
+
+@functools.lru_cache(maxsize=None)
+def ac_and_check_fn(plant, cell, n_train: int, n_check: int, keep_trace: bool,
+                    controller: ActorCriticController = ActorCriticController()):
+    """`ac_cases_fn` (not shared) and `protocol_check_fn` as one multi-trial rollout: one time loop for both.
+
+    The actor-critic's environments and the check's PI environments are one batch of an
+    `softforce.control.EitherController`, run for ``max(n_train + 1, n_check)`` trials; each kind
+    reads its own trials (an actor-critic's scored episode is its ``n_train``-th, the check's are the
+    first `n_check`). Every environment keeps its key and its trajectory: the traces, scores and
+    failures are the two programs' bits, the episodes' mean squared errors (reduced over a larger
+    array) agree to float32 rounding (tests/test_study.py). On a GPU, where each time loop costs
+    its steps' latency whatever the batch, the evaluation runs one multi-trial loop instead of two.
+
+    Returns:
+      ``fn(c, train_refs, eval_refs, keys, kp, ki, check_ref) -> (scores, trace or None, episode_mse,
+      trial_mse, trial_failed)`` (jitted, the cell's plant parameters bound): `ac_cases_fn`'s three
+      results and `protocol_check_fn`'s two.
+    """
+    program = _ac_and_check_program(plant, float(cell.rest_between_trials_s), n_train, n_check, keep_trace, controller)
+    return BoundJit(program, _cell_params(plant, cell))
+
+
+@functools.lru_cache(maxsize=None)
+def _ac_and_check_program(plant, rest_s: float, n_train: int, n_check: int, keep_trace: bool,
+                          controller: ActorCriticController):
+    _onsets()
+    either = EitherController(controller, PIController())
+    n_trials = max(n_train + 1, n_check)
+
+    def cases(c, train_refs, eval_refs, keys, kp, ki, check_ref, pp):
+        n_cases, n_seeds = next(iter(c.values())).shape[0], keys.shape[0]
+        per = _per_env(c, n_seeds)
+        extra = {k: per[k] for k in ("actor_w", "lr_boost", "decay_samples") if k in per}
+        ac = ac_params(None, per).replace(**extra)
+        # The check's environments take the first case's actor-critic parameters (never used: the PI drives them).
+        ac = jax.tree_util.tree_map(lambda a, ax: a if ax is None else jnp.concatenate([a, jnp.repeat(a[:1], n_seeds, axis=0)]),
+                                    ac, batch_axes(ac, *(AC_BATCHED + tuple(extra))))
+        n_ac = n_cases * n_seeds
+        pi = PIParams(jnp.full((n_ac + n_seeds,), kp), jnp.full((n_ac + n_seeds,), ki))
+        params = EitherParams(ac, pi, jnp.arange(n_ac + n_seeds) >= n_ac)
+        axes = EitherParams(batch_axes(ac, *(AC_BATCHED + tuple(extra))), PIParams(0, 0), 0)
+        ac_refs = jax.tree_util.tree_map(lambda a, b: jnp.stack([a] * n_train + [b] * (n_trials - n_train), axis=1),
+                                         train_refs, eval_refs)  # (C, trials, T): trained, scored, then unread
+        check_refs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n_seeds, n_trials) + a.shape), check_ref)
+        refs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([_per_env(a, n_seeds), b]), ac_refs, check_refs)
+        out = rollout_trials_batch(plant, pp, either, params, jnp.concatenate([_env_keys(keys, n_cases), keys]),
+                                   in_axes=(None, axes), force_refs=refs, rest_s=rest_s)
+        trace = jax.tree_util.tree_map(lambda x: x[:n_ac], out.trace)
+        last = jax.tree_util.tree_map(lambda x: x[:, n_train], trace)
+        scores = _score(last, jnp.bitwise_or.reduce(out.status[:n_ac, : n_train + 1], axis=1))
+        mse = jnp.mean((out.trace.force_n - out.trace.force_ref_n) ** 2, axis=-1)  # to float32 rounding of the two programs
+        return (_by_case(scores, n_cases), _first_seed(_by_case(last, n_cases), keep_trace),
+                _by_case(mse[:n_ac, : n_train + 1], n_cases), mse[n_ac:, :n_check], out.status[n_ac:, :n_check] != 0)
+
+    return fast_jit(cases)
 
 
 def _cell_params(plant, cell):

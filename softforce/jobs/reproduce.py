@@ -49,13 +49,13 @@ from ..jit import CompileAhead, compile_together
 from ..plants import make_plant
 from ..timing import CONTROL_RATE_HZ
 from .evaluate import (
+    ac_and_check_fn,
     ac_candidate_arrays,
     ac_cases_fn,
     cost,
     fixed_case_arrays,
     fixed_cases_fn,
     host_scores,
-    protocol_check_fn,
     stack_refs,
 )
 from .findings import findings, variant_entry
@@ -287,7 +287,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
                 log(f"[evaluate] {len(fixed)} fixed-gain and {len(ac)} actor-critic cases x {cfg.eval_seeds} seeds on {cfg.eval_plant}")
             compile_together(programs.values())  # on a CPU, here in parallel; elsewhere compiled ahead already (a no-op)
             run = {name: fn(*args) for name, (fn, args) in programs.items()}
-            (f_scores, f_trace), (a_scores, a_trace, a_curve) = run["fixed"], run["ac"]
+            (f_scores, f_trace), (a_scores, a_trace, a_curve, trial, failed) = run["fixed"], run["trials"]
             cases = [(case, f_scores, f_trace, i) for i, case in enumerate(fixed)] + [(case, a_scores, a_trace, i) for i, case in enumerate(ac)]
             variants = {}
             for (name, shape, which), scores, trace, i in cases:
@@ -305,7 +305,6 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
                     arrays[f"{tag}|{suffix}"] = np.asarray(getattr(trace, field))[i]
             res["ac_variants"] = {v: variant_entry(variants[v], departures) for v, departures in
                                   (("faithful", []), ("searched", ["learning rates and exploration searched over AC_RANGES"]))}
-            trial, failed = run["check"]
             # Fresh rollouts of the same PI on the same keys: the evaluation's PI row.
             trial_mean, fresh = np.asarray(trial).mean(axis=0), np.asarray(res["sinusoid"]["old"]["PI"]["mse_seeds"])
             spread = 2.0 * fresh.std() + 1e-3 * fresh.mean()
@@ -367,7 +366,7 @@ def _import_matplotlib() -> None:
 
 
 def _evaluate_calls(cfg, cell, plant, gains, ac_best, ff, keys):
-    """The evaluation's cases and its three programs with their arguments: ``(fixed, ac, settings, programs)``.
+    """The evaluation's cases and its two programs with their arguments: ``(fixed, ac, settings, programs)``.
 
     `gains` and `ac_best` are the tune stages' results; placeholders of the same structure give the
     same programs (`_ahead_calls`).
@@ -382,13 +381,12 @@ def _evaluate_calls(cfg, cell, plant, gains, ac_best, ff, keys):
         lambda *a: jnp.concatenate(a),
         *[ac_candidate_arrays(sh, {k: np.asarray([x]) for k, x in settings[v][sh].items() if k in AC_RANGES}) for v, sh, _ in ac])
     pi = gains["PI/sinusoid"]
-    programs = {  # three independent programs: compiled at once, then run
+    programs = {  # two independent programs: compiled at once, then run; the second's one time loop serves the
+        # actor-critic's episodes and the protocol check's trials (`ac_and_check_fn`)
         "fixed": (fixed_cases_fn(plant, cell, True), (*fixed_case_arrays(jobs), ff, keys)),
-        "ac": (ac_cases_fn(plant, cell, cfg.ac_train_trials, True),
-               (c_ac, stack_refs([_reference(sh, "old") for _, sh, _ in ac]), stack_refs([_reference(sh, w) for _, sh, w in ac]),
-                keys)),
-        "check": (protocol_check_fn(plant, cell, cfg.protocol_trials),
-                  (jnp.asarray(pi["kp_mps_per_n"]), jnp.asarray(pi["ki_mps_per_ns"]), _reference("sinusoid", "old"), keys)),
+        "trials": (ac_and_check_fn(plant, cell, cfg.ac_train_trials, cfg.protocol_trials, True),
+                   (c_ac, stack_refs([_reference(sh, "old") for _, sh, _ in ac]), stack_refs([_reference(sh, w) for _, sh, w in ac]),
+                    keys, jnp.asarray(pi["kp_mps_per_n"]), jnp.asarray(pi["ki_mps_per_ns"]), _reference("sinusoid", "old"))),
     }
     return fixed, ac, settings, programs
 
