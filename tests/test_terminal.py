@@ -72,8 +72,8 @@ def test_start_up_rules(monkeypatch):
 
 def test_threefry_is_lowered_unrolled_on_the_cpu_with_the_same_bits():
     """softforce's import lowers threefry on the CPU without the nested loop; draws inside a scan keep their bits."""
-    if not jax.__version__.startswith(_startup.VERIFIED_JAX):
-        pytest.skip(f"jax {jax.__version__} keeps its own threefry lowering")
+    if not jax.__version__.startswith(_startup.VERIFIED_JAX) or _startup._set(os.environ, "SOFTFORCE_PRNG_DEFAULTS"):
+        pytest.skip(f"jax {jax.__version__} keeps its own threefry lowering here")
     keys = jax.random.split(jax.random.key(3), 4)
 
     def program():  # a fresh function each time: its own trace and lowering
