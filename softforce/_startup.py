@@ -32,12 +32,15 @@ JAX has started nothing here can change it any more.
   Every random draw inside a compiled time step (sensor noise, the actor-critic's exploration, the
   jitter of the cell's latency) was a loop nested in the step's loop; on XLA's CPU runtime each
   step then paid each nested loop's per-iteration cost. Unrolled, a fixed-gain search on the axis
-  plant runs in about half the time and compiles in about two thirds, and an actor-critic search
-  runs about a fifth faster (docs/performance.md). The hash is integer arithmetic: the same bits
+  plant runs in about half the time and compiles in about two thirds, an actor-critic search runs
+  about a fifth faster, and the default ``softforce reproduce`` (the axis plant throughout) took
+  45-52 s cold against 55-56 s; MJX programs compile about a fifth slower on the CPU and run as
+  fast or faster (docs/performance.md). The hash is integer arithmetic: the same bits
   (tests/test_terminal.py), so only the programs' text and their cache entries differ. JAX's own
   change of the CPU lowering (jax-ml/jax#37872, measured there the same way) is not in the jax
   this workplace installs. It acts on the jax versions where it was checked (`VERIFIED_JAX`);
-  ``SOFTFORCE_PRNG_DEFAULTS=1`` keeps JAX's lowering.
+  ``SOFTFORCE_PRNG_DEFAULTS=1`` keeps JAX's lowering (the test suite sets it: at its XLA level 0
+  and with its many MJX programs, JAX's rule compiles the suite about a fifth faster).
 """
 
 from __future__ import annotations
@@ -207,5 +210,10 @@ def unrolled_threefry(environ=None, *, unrolled: bool = True) -> bool:
         prim, rule = fry.threefry2x32_p, (fry._threefry2x32_lowering_rule if unrolled else fry._threefry2x32_cpu_lowering_rule)
     except (ImportError, AttributeError):  # another jax: its own lowering stays
         return False
+    global _UNROLLED_THREEFRY
     mlir.register_lowering(prim, rule, platform="cpu", inline=not unrolled)  # JAX's own inline choice of each rule
+    _UNROLLED_THREEFRY = unrolled
     return unrolled
+
+
+_UNROLLED_THREEFRY = False  # whether `unrolled_threefry` registered the unrolled rule last

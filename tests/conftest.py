@@ -20,6 +20,8 @@ every subprocess a test starts:
   bits between two different programs (a sweep spread over one device or four, docs/determinism.md)
   is checked at the user's level (`run_on_devices(..., users_level=True)` in tests/test_sweep.py).
   ``SOFTFORCE_XLA_DEFAULTS=1`` runs the suite with XLA's defaults instead (all three off).
+* JAX's own threefry lowering on the CPU (``SOFTFORCE_PRNG_DEFAULTS=1``; softforce lowers it unrolled for
+  users, `softforce._startup.unrolled_threefry`): the same bits, and about a fifth less compile time here.
 * One persistent compilation cache for the whole run (`softforce._cache`), in a new empty folder:
   the run starts cold, as CI does, and a program that several tests, workers or subprocesses build
   is compiled once. ``SOFTFORCE_TEST_CACHE_DIR=DIR`` keeps it in DIR instead, across runs.
@@ -46,6 +48,11 @@ USERS_OPTIMISATION_LEVEL = 3
 if (os.environ.get("SOFTFORCE_XLA_DEFAULTS", "").strip().lower() in ("", "0", "false", "no", "off")
         and "--xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", "")):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_SUITE_XLA_FLAGS}".strip()
+
+# JAX's own (rolled) threefry lowering on the CPU, not softforce's unrolled one (`softforce._startup.unrolled_threefry`):
+# the same bits; at the suite's XLA level 0 and with its many MJX programs, JAX's rule compiles the suite about a fifth
+# faster (docs/performance.md). tests/test_terminal.py checks the unrolled rule and its bits explicitly.
+os.environ.setdefault("SOFTFORCE_PRNG_DEFAULTS", "1")
 
 _SESSION_CACHE_ENV = "SOFTFORCE_TEST_SESSION_CACHE"  # set by the first process of a run; its workers inherit it
 _OWN_CACHE = None

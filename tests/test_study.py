@@ -247,10 +247,13 @@ def test_a_run_that_compiles_ahead_gives_the_same_bits(tiny_study, tmp_path):
     assert (tmp_path / "run" / "stages" / "traces.npz").read_bytes() == (tiny_study / "stages" / "traces.npz").read_bytes()
 
 
+@pytest.mark.e2e
 def test_the_actor_critic_and_the_protocol_check_in_one_time_loop_keep_their_numbers():
     """`ac_and_check_fn` (reproduce's evaluation: one multi-trial loop for both kinds) against the two programs
     it replaces: the same traces, scores and failures bit for bit, the episodes' MSEs to float32 rounding;
-    also with more check trials than actor-critic episodes (the actor-critic's scored episode is then not the last)."""
+    also with more check trials than actor-critic episodes (the actor-critic's scored episode is then not the last).
+    In the e2e tier (three programs to compile, 9 s); the fast tier runs `ac_and_check_fn` in the tiny study
+    (tests/test_cli.py) and `EitherController` in its doctest."""
     from softforce.jobs.evaluate import ac_and_check_fn, ac_candidate_arrays, ac_cases_fn, protocol_check_fn, stack_refs
     from softforce.jobs.study import AC_FAITHFUL, AC_RANGES
 

@@ -72,8 +72,9 @@ def test_start_up_rules(monkeypatch):
 
 def test_threefry_is_lowered_unrolled_on_the_cpu_with_the_same_bits():
     """softforce's import lowers threefry on the CPU without the nested loop; draws inside a scan keep their bits."""
-    if not jax.__version__.startswith(_startup.VERIFIED_JAX) or _startup._set(os.environ, "SOFTFORCE_PRNG_DEFAULTS"):
-        pytest.skip(f"jax {jax.__version__} keeps its own threefry lowering here")
+    if not jax.__version__.startswith(_startup.VERIFIED_JAX):
+        pytest.skip(f"jax {jax.__version__} keeps its own threefry lowering")
+    was = _startup._UNROLLED_THREEFRY  # the suite runs with JAX's rule (SOFTFORCE_PRNG_DEFAULTS, tests/conftest.py)
     keys = jax.random.split(jax.random.key(3), 4)
 
     def program():  # a fresh function each time: its own trace and lowering
@@ -89,11 +90,13 @@ def test_threefry_is_lowered_unrolled_on_the_cpu_with_the_same_bits():
         assert _startup.unrolled_threefry(unrolled=False) is False
         rolled = program()
         n_rolled, out_rolled = loops(rolled), jax.device_get(rolled(keys))
-    finally:
         assert _startup.unrolled_threefry({}) is True
-    unrolled = program()
-    assert (n_rolled, loops(unrolled)) == (4, 1)  # the scan's loop; without the rule one more per hash (split, normal, uniform)
-    for a, b in zip(jax.tree_util.tree_leaves(out_rolled), jax.tree_util.tree_leaves(jax.device_get(unrolled(keys)))):
+        unrolled = program()
+        n_unrolled, out_unrolled = loops(unrolled), jax.device_get(unrolled(keys))
+    finally:
+        _startup.unrolled_threefry({}, unrolled=was)  # the process's rule again
+    assert (n_rolled, n_unrolled) == (4, 1)  # the scan's loop; without the rule one more per hash (split, normal, uniform)
+    for a, b in zip(jax.tree_util.tree_leaves(out_rolled), jax.tree_util.tree_leaves(out_unrolled)):
         assert a.dtype == b.dtype and (a == b).all()
 
 
