@@ -29,3 +29,19 @@ def test_two_devices_collect_the_same_logs_as_one(tmp_path, run_on_devices):
     np.testing.assert_allclose(out[1]["z"], out[2]["z"], rtol=0, atol=1e-6)
     assert np.max(np.abs(out[1]["fz"] - out[2]["fz"])) <= 0.1 + 1e-4
     assert np.mean(out[1]["fz"] == out[2]["fz"]) > 0.99
+
+
+def test_the_axis_plant_collects_on_the_host_and_a_bad_device_is_refused():
+    """``CollectConfig.device``: ``auto`` runs the axis plant on the host CPU's devices and MJX on JAX's default ones."""
+    import jax
+    import pytest
+
+    from softforce.errors import UsageError
+    from softforce.jobs.collect import CollectConfig, _devices
+
+    assert _devices(CollectConfig()) == tuple(jax.devices("cpu"))
+    assert _devices(CollectConfig(plant="mjx")) == tuple(jax.devices())
+    assert _devices(CollectConfig(plant="mjx", device="cpu")) == tuple(jax.devices("cpu"))
+    assert _devices(CollectConfig(device="default")) == tuple(jax.devices())
+    with pytest.raises(UsageError, match=r"CollectConfig.device must be 'auto', 'cpu' or 'default' \(got 'gpu'\)"):
+        CollectConfig(device="gpu")

@@ -65,6 +65,9 @@ class CollectConfig:
       amplitude_range_m: (low, high) amplitudes of the random position references (m).
       frequency_range_hz: (low, high) frequencies of the random references (Hz).
       chunk_trials: trials per jitted chunk.
+      device: where the trials run: ``"auto"`` (the default: the host CPU for the axis plant, whose
+        many small per-sample operations compile and run faster there than as a GPU's kernels, and
+        JAX's default devices for MJX), ``"cpu"`` or ``"default"`` (JAX's default devices).
 
     Raises:
       UsageError: a field out of range, naming it.
@@ -90,6 +93,7 @@ class CollectConfig:
     amplitude_range_m: tuple[float, float] = (0.001, 0.005)
     frequency_range_hz: tuple[float, float] = (0.03, 0.5)
     chunk_trials: int = 32
+    device: Literal["auto", "cpu", "default"] = "auto"
 
     def __post_init__(self):
         check_fields(self)
@@ -111,6 +115,8 @@ class CollectConfig:
                 raise UsageError(f"CollectConfig.{name} must be (low, high) with low <= high (got {getattr(self, name)!r})")
         if self.plant not in ("axis", "mjx"):
             raise UsageError(f"CollectConfig.plant must be 'axis' or 'mjx' (got {self.plant!r})")
+        if self.device not in ("auto", "cpu", "default"):
+            raise UsageError(f"CollectConfig.device must be 'auto', 'cpu' or 'default' (got {self.device!r})")
 
 
 def _reference(family: int, key, cfg: CollectConfig) -> tr.Reference:
@@ -166,7 +172,7 @@ def _collect_fn(plant_name: str, devices: tuple):
         out = rollout_batch(plant, params, ctrl, cparams, k, in_axes=(batch_axes(params, "contact"), None), position_ref=ref)
         return out.trace, out.status
 
-    return fast_jit(batch, in_shardings=(shared, shared) + (by_trial,) * 3), by_trial, plant  # MJX on a CPU needs it
+    return fast_jit(batch, in_shardings=(shared, shared) + (by_trial,) * 3), by_trial, shared, plant  # MJX on a CPU needs it
 
 
 @functools.partial(jax.jit, static_argnums=(1,))
@@ -177,6 +183,16 @@ def _trial_keys(seed, n_trials: int, stiffness_spread):
     return k_ref, scale, jax.random.split(k_run, n_trials)
 
 
+def _devices(cfg: CollectConfig) -> tuple:
+    """The devices of ``cfg.device``: the host CPU's for ``cpu`` (and ``auto`` on the axis plant), else JAX's default ones."""
+    if cfg.device == "cpu" or (cfg.device == "auto" and cfg.plant == "axis"):
+        try:
+            return tuple(jax.devices("cpu"))
+        except RuntimeError:  # JAX_PLATFORMS without cpu: run where JAX can
+            pass
+    return tuple(jax.devices())
+
+
 def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, faults=None, devices=None) -> dict:
     """Run the data collection; returns numpy arrays of shape (n_trials, n_samples).
 
@@ -184,7 +200,7 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
       cfg: the `CollectConfig`.
       progress: show a progress bar over the chunks.
       faults: `softforce.sensors.FaultParams` injected into every trial (default: none).
-      devices: devices to shard each chunk's trials over (default ``jax.devices()``); the logs
+      devices: devices to shard each chunk's trials over (default: those of ``cfg.device``); the logs
         depend on them only through float32 rounding (tests/test_collect.py).
 
     Returns:
@@ -196,16 +212,17 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
     The module docstring's example runs a tiny collection (its jit compile takes seconds, so it is
     not repeated here).
     """
-    devs = tuple(jax.devices() if devices is None else devices)
-    run, by_trial, plant = _collect_fn(cfg.plant, devs)
+    devs = tuple(_devices(cfg) if devices is None else devices)
+    run, by_trial, shared, plant = _collect_fn(cfg.plant, devs)
     base = load_cell(cfg.cell).plant_params(plant.default_params())
     if faults is not None:
         base = base.replace(faults=faults)
     plant.validate(base)
+    base = jax.device_put(base, shared)
     k_ref, scale, keys = _trial_keys(cfg.seed, cfg.n_trials, cfg.stiffness_spread)
     refs, fams = _references(cfg, k_ref), _families(cfg)
     refs, scale = jax.device_get((refs, scale))  # chunks are sliced on the host: no gather program per chunk size
-    cparams = ComplianceParams(cfg.a_mps_per_n, cfg.kp_per_s)
+    cparams = jax.device_put(ComplianceParams(cfg.a_mps_per_n, cfg.kp_per_s), shared)
     chunks = []
     starts = range(0, cfg.n_trials, cfg.chunk_trials)
     if progress:
