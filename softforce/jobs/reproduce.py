@@ -165,7 +165,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
       MSE (N^2, mean, std and per seed), contact losses, failed trials and (steps) transitions
       (samples); the tuned gains (m/s per N, m/s per N s) with their search ranges; the cell;
       the protocol check; the findings with their verdicts; the model's test MAE (m/s) and
-      timings (s).
+      the stages' seconds (their plots, drawn by a background `Writer` beside the next stages, not counted).
 
     Raises:
       UsageError: `out_dir` holds a run with another configuration.
