@@ -299,8 +299,8 @@ def run_train(
             shutil.rmtree(out_dir / "model")  # an earlier, shorter run's model is not this run's
         _write_history(out_dir / "history.csv", history)
         _io.atomic_write_json(out_dir / "metrics.json", metrics)
-        if plots:
-            (draw or _call)(_plots, out_dir, model, ds, history)
+        if plots:  # on the training device in whichever thread draws them (jax.default_device is per thread)
+            (draw or _call)(functools.partial(_on_device, config, _plots), out_dir, model, ds, history)
         _io.write_manifest(out_dir, manifest, seed=config.seed)
     if verdict == "failed" and not keep_worse:
         kept = "metrics.json, history.csv and the plots are" if plots else "metrics.json and history.csv are"
@@ -318,6 +318,11 @@ def run_train(
 
 def _call(fn, *args):
     fn(*args)
+
+
+def _on_device(config: TrainConfig, fn, *args):
+    with _train_device(config):
+        fn(*args)
 
 
 def _continues(name: str, old, new) -> bool:
