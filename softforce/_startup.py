@@ -34,7 +34,7 @@ JAX has started nothing here can change it any more.
   step then paid each nested loop's per-iteration cost. Unrolled, a fixed-gain search on the axis
   plant runs in about half the time and compiles in about two thirds, an actor-critic search runs
   about a fifth faster, and the default ``softforce reproduce`` (the axis plant throughout) took
-  45-52 s cold against 55-56 s; MJX programs compile about a fifth slower on the CPU and run as
+  45-52 s cold against 55-56 s in one alternated pair; MJX programs compile about a fifth slower on the CPU and run as
   fast or faster (docs/performance.md). The hash is integer arithmetic: the same bits
   (tests/test_terminal.py), so only the programs' text and their cache entries differ. JAX's own
   change of the CPU lowering (jax-ml/jax#37872, measured there the same way) is not in the jax

@@ -39,9 +39,12 @@ def test_the_axis_plant_collects_on_the_host_and_a_bad_device_is_refused():
     from softforce.errors import UsageError
     from softforce.jobs.collect import CollectConfig, _devices
 
-    assert _devices(CollectConfig()) == tuple(jax.devices("cpu"))
-    assert _devices(CollectConfig(plant="mjx")) == tuple(jax.devices())
-    assert _devices(CollectConfig(plant="mjx", device="cpu")) == tuple(jax.devices("cpu"))
-    assert _devices(CollectConfig(device="default")) == tuple(jax.devices())
+    cpus, gpus = tuple(jax.devices("cpu")), ("gpu:0", "gpu:1")  # a GPU host, as _devices sees it
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(jax, "devices", lambda backend=None: list(cpus) if backend == "cpu" else list(gpus))
+        assert _devices(CollectConfig()) == cpus
+        assert _devices(CollectConfig(plant="mjx")) == gpus
+        assert _devices(CollectConfig(plant="mjx", device="cpu")) == cpus
+        assert _devices(CollectConfig(device="default")) == gpus
     with pytest.raises(UsageError, match=r"CollectConfig.device must be 'auto', 'cpu' or 'default' \(got 'gpu'\)"):
         CollectConfig(device="gpu")

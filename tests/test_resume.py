@@ -237,3 +237,6 @@ def test_a_stage_record_waits_for_the_plots_before_it_and_a_failed_plot_stops_th
     on_disk = Stages(tmp_path)
     assert on_disk.load("collect") == {"path": "data/logs.csv", "samples": 3}
     assert not on_disk.done("train")  # its plot failed: a rerun trains again
+    assert writer.failed and not stages.done("train")  # nor does the run's own view claim it
+    with pytest.raises(RuntimeError, match="the plot failed"):
+        writer.wait()  # raised every time it is asked

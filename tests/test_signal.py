@@ -47,6 +47,7 @@ def test_design_is_scipys_bit_for_bit(fs):
             _, poles, _ = scipy.signal.butter(order, cutoff, btype="low", fs=fs, output="zpk")
             p2, b2, a2 = _butter(order, float(cutoff), fs)
             assert np.array_equal(b2, b) and np.array_equal(a2, a) and np.array_equal(p2, poles), (order, cutoff)
+            assert b2.dtype == a2.dtype == np.float64 and p2.dtype == np.complex128, (order, cutoff)
             bn, an = b / a[0], a / a[0]
             assert np.array_equal(_lfilter_zi(bn, an), scipy.signal.lfilter_zi(bn, an)), (order, cutoff)
     b, a, zi = _design(0.5, FS, 2)

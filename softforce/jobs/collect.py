@@ -219,8 +219,9 @@ def collect(cfg: CollectConfig = CollectConfig(), *, progress: bool = False, fau
         base = base.replace(faults=faults)
     plant.validate(base)
     base = jax.device_put(base, shared)
-    k_ref, scale, keys = _trial_keys(cfg.seed, cfg.n_trials, cfg.stiffness_spread)
-    refs, fams = _references(cfg, k_ref), _families(cfg)
+    with jax.default_device(devs[0]):  # the references and keys too: the logs are those devices' alone
+        k_ref, scale, keys = _trial_keys(cfg.seed, cfg.n_trials, cfg.stiffness_spread)
+        refs, fams = _references(cfg, k_ref), _families(cfg)
     refs, scale = jax.device_get((refs, scale))  # chunks are sliced on the host: no gather program per chunk size
     cparams = jax.device_put(ComplianceParams(cfg.a_mps_per_n, cfg.kp_per_s), shared)
     chunks = []

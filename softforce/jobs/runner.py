@@ -454,9 +454,9 @@ class Writer:
     is free (XLA releases it), so a job that hands its plots to a `Writer` draws them while its next stage
     computes. A stage record submitted after its stage's plots (`Stages` with a writer) reaches the disk
     only once they have: a run stopped before then does that stage again on its rerun. After a task
-    fails, the tasks queued behind it are skipped, and the failure is raised again by the next
+    fails, the tasks queued behind it are skipped, and the failure is raised again by every later
     `submit`, by `wait` and on leaving the ``with``, which waits for every task (also when the block
-    raised: nothing is left half-written).
+    raised: nothing is left half-written; an interrupt while waiting cancels what has not started).
 
     Args:
       background: False runs each task at once in the caller's thread (the same files, in the same order).
@@ -474,45 +474,50 @@ class Writer:
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="softforce-writer") if background else None
         self._futures: list[Future] = []
         self._lock = threading.Lock()
-        self._failed = False
+        self._error: BaseException | None = None
+
+    @property
+    def failed(self) -> bool:
+        """Whether a task failed (everything queued after it is skipped)."""
+        return self._error is not None
 
     def submit(self, fn: Callable, *args, **kwargs) -> None:
         """Queue ``fn(*args, **kwargs)`` after the tasks before it; raises an earlier task's failure first."""
         self._raise_failed()
         if self._pool is None:
-            fn(*args, **kwargs)
+            self._run(fn, args, kwargs)
             return
         with self._lock:
+            self._futures = [f for f in self._futures if not f.done()]
             self._futures.append(self._pool.submit(self._run, fn, args, kwargs))
 
     def _run(self, fn, args, kwargs) -> None:
-        if self._failed:
+        if self._error is not None:
             return  # after a failure nothing more is written: a later stage's record would claim what is not there
         try:
             fn(*args, **kwargs)
-        except BaseException:
-            self._failed = True
+        except BaseException as e:
+            self._error = e
             raise
 
     def _raise_failed(self) -> None:
-        with self._lock:
-            done = [f for f in self._futures if f.done()]
-            self._futures = [f for f in self._futures if not f.done()]
-        for f in done:
-            f.result()
+        if self._error is not None:
+            raise self._error
 
     def wait(self) -> None:
-        """Block until every queued task has run; raises the first failure."""
+        """Block until every queued task has run; raises the first failure (every time it is asked)."""
         with self._lock:
             futures, self._futures = self._futures, []
-        error = None
-        for f in futures:
+        for i, f in enumerate(futures):
             try:
                 f.result()
-            except BaseException as e:  # noqa: BLE001 - the first one is raised once all have run
-                error = error or e
-        if error is not None:
-            raise error
+            except (KeyboardInterrupt, SystemExit):
+                for g in futures[i + 1:]:
+                    g.cancel()
+                raise
+            except BaseException:  # noqa: BLE001, S110 - kept in self._error, raised below
+                pass
+        self._raise_failed()
 
     def __enter__(self) -> "Writer":
         return self
@@ -524,11 +529,11 @@ class Writer:
             else:
                 try:
                     self.wait()
-                except BaseException:  # noqa: BLE001, S110 - the block's own error is the one to raise
+                except Exception:  # noqa: BLE001, S110 - the block's own error is the one to raise
                     pass
         finally:
             if self._pool is not None:
-                self._pool.shutdown(wait=True)
+                self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 class Stages:
@@ -564,6 +569,14 @@ class Stages:
         self._log = log
         self._writer = writer
         self._pending: dict[str, object] = {}
+        self._pending_lock = threading.Lock()
+
+    def _pending_record(self, name: str):
+        """The record of `name` not yet on disk, or None (none, or the writer failed: it never will be)."""
+        if self._writer is None or self._writer.failed:
+            return None
+        with self._pending_lock:
+            return self._pending.get(name)
 
     def path(self, name: str, suffix: str = ".json") -> Path:
         """The file of stage `name`."""
@@ -586,7 +599,7 @@ class Stages:
           arrays: the stage's arrays (``stages/<arrays>.npz``, written before its JSON), which must
             read back too: a missing or damaged one is reported and the stage is done again.
         """
-        if name not in self._pending:
+        if self._pending_record(name) is None:
             try:
                 self._read(name)
             except FileNotFoundError:
@@ -602,8 +615,8 @@ class Stages:
         Raises:
           UsageError: the stage has not run, or its file is damaged (one line naming it).
         """
-        if name in self._pending:
-            return json.loads(json.dumps(self._pending[name]))
+        if (pending := self._pending_record(name)) is not None:
+            return json.loads(json.dumps(pending))
         try:
             return self._read(name)
         except FileNotFoundError:
@@ -614,12 +627,15 @@ class Stages:
         if self._writer is None:
             atomic_write_json(self.path(name), obj)
             return
-        self._pending[name] = obj = json.loads(json.dumps(obj, default=_json_default))  # as it will read back
+        obj = json.loads(json.dumps(obj, default=_json_default))  # as it will read back
+        with self._pending_lock:
+            self._pending[name] = obj
 
         def write():
             atomic_write_json(self.path(name), obj)
-            if self._pending.get(name) is obj:
-                del self._pending[name]
+            with self._pending_lock:
+                if self._pending.get(name) is obj:
+                    del self._pending[name]
 
         self._writer.submit(write)
 
