@@ -240,3 +240,23 @@ def test_a_stage_record_waits_for_the_plots_before_it_and_a_failed_plot_stops_th
     assert writer.failed and not stages.done("train")  # nor does the run's own view claim it
     with pytest.raises(RuntimeError, match="the plot failed"):
         writer.wait()  # raised every time it is asked
+
+
+@pytest.mark.e2e
+def test_a_run_stopped_before_collects_record_landed_retrains_on_the_new_logs(tmp_path, copy_of_tiny_study):
+    """The collect record waits behind its plots (`Writer`): a run stopped in between collects again on its rerun, and
+    a train folder it left (trained on logs that, with MJX on a GPU, need not come back bit for bit) is started afresh,
+    not refused. The stand-in for such logs: the train folder's record of its inputs names another file."""
+    from softforce.cli import main
+
+    out = copy_of_tiny_study(tmp_path / "study")
+    for name in ("collect.json", "train.json", "tune.json", "tune_ac.json", "evaluate.json", "traces.npz"):
+        (out / "stages" / name).unlink(missing_ok=True)
+    (out / "results.json").unlink()
+    run_file = out / "train" / ".softforce-run.json"
+    doc = json.loads(run_file.read_text())
+    doc["inputs"]["data_sha256"] = ["0" * 64]
+    run_file.write_text(json.dumps(doc))
+    assert main(["reproduce", "--out", str(out), "--scale", "tiny", "--no-progress"]) == 0
+    assert json.loads(run_file.read_text())["inputs"]["data_sha256"] != ["0" * 64]
+    assert json.loads((out / "results.json").read_text())["scale"] == "tiny"

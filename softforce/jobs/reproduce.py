@@ -231,7 +231,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
             cfg, cell, out, Stages(out, log=lambda _: None), tune_plant, eval_plant, tcfg, tune_keys, eval_keys, load_ff=trained)
         with CompileAhead(ahead):
             # 1. collect
-            if stage("collect"):
+            if collected := stage("collect"):
                 from .collect import CollectConfig, collect, plot_collected, write_collected
 
                 ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant, cell=cfg.cell)
@@ -246,7 +246,10 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
             if stage("train"):
                 from .train import run_train
 
+                # A train folder left by a run stopped before its collect record reached the disk was trained on
+                # the logs just replaced: start it afresh (otherwise it resumes).
                 summary = run_train([data_path], out / "train", tcfg, progress=progress, draw=writer.submit,
+                                    overwrite=True if collected else None,
                                     keep_worse=True)  # the study's model, whatever its quality: results.json reports it
                 m = summary["metrics"]
                 finish("train", {"test_mae": float(m["test_mae_mps"]), "test_max_abs_error": float(m["test_max_abs_error_mps"]),
