@@ -22,7 +22,7 @@ import numpy as np
 
 from ._io import atomic_savefig
 
-__all__ = ["Loop", "fixed_layout", "force_tracking", "hysteresis", "new_figure", "position_tracking", "save_figure"]
+__all__ = ["Loop", "backend", "fixed_layout", "force_tracking", "hysteresis", "new_figure", "position_tracking", "save_figure"]
 
 DEPTH_LABEL = "depth below the undeformed sponge top (mm)"
 FORCE_LABEL = "force (N, zeroed at trial start)"
@@ -69,12 +69,18 @@ def new_figure(nrows: int = 1, ncols: int = 1, *, figsize, layout: str | None = 
       >>> axes.shape, type(fig.canvas).__name__
       ((2, 3), 'FigureCanvasAgg')
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
+    Figure, FigureCanvasAgg = backend()
     fig = Figure(figsize=figsize, layout=layout)
     FigureCanvasAgg(fig)
     return fig, fig.subplots(nrows, ncols, **subplots_kw)
+
+
+def backend():
+    """matplotlib's ``(Figure, FigureCanvasAgg)``, imported on first use (about 1 s: a job may call it early, in the background)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    return Figure, FigureCanvasAgg
 
 
 def save_figure(fig, path, *, dpi: int = 90, margins_in: dict | None = None, rect=None) -> None:

@@ -136,14 +136,11 @@ def _ac_program(plant, rest_s: float, n_train: int, keep_trace: bool, shared: bo
 
     def cases(c, train_refs, eval_refs, keys, pp):
         n_cases, n_seeds = next(iter(c.values())).shape[0], keys.shape[0]
-        per = _per_env(c, n_seeds)
-        extra = {k: per[k] for k in ("actor_w", "lr_boost", "decay_samples") if k in per}
-        params = ac_params(None, per).replace(**extra)
+        params, axes = _ac_env_params(c, n_seeds)
         lead = 0 if shared else 1
         refs = jax.tree_util.tree_map(
             lambda a, b: jnp.concatenate([jnp.stack([a] * n_train, axis=lead), jnp.expand_dims(b, lead)], axis=lead),
             train_refs, eval_refs)
-        axes = batch_axes(params, *(AC_BATCHED + tuple(extra)))
         out = rollout_trials_batch(plant, pp, controller, params, _env_keys(keys, n_cases), in_axes=(None, axes),
                                    force_refs=refs if shared else _per_env(refs, n_seeds), rest_s=rest_s)
         last = jax.tree_util.tree_map(lambda x: x[:, -1], out.trace)
@@ -153,6 +150,14 @@ def _ac_program(plant, rest_s: float, n_train: int, keep_trace: bool, shared: bo
                 _by_case(episode_mse, n_cases))
 
     return fast_jit(cases)
+
+
+def _ac_env_params(c, n_seeds):
+    """Case-major actor-critic candidates (C,) -> one row per environment (C * S) and their vmap axes."""
+    per = _per_env(c, n_seeds)
+    extra = {k: per[k] for k in ("actor_w", "lr_boost", "decay_samples") if k in per}
+    params = ac_params(None, per).replace(**extra)
+    return params, batch_axes(params, *(AC_BATCHED + tuple(extra)))
 
 
 @functools.lru_cache(maxsize=None)
@@ -214,16 +219,14 @@ def _ac_and_check_program(plant, rest_s: float, n_train: int, n_check: int, keep
 
     def cases(c, train_refs, eval_refs, keys, kp, ki, check_ref, pp):
         n_cases, n_seeds = next(iter(c.values())).shape[0], keys.shape[0]
-        per = _per_env(c, n_seeds)
-        extra = {k: per[k] for k in ("actor_w", "lr_boost", "decay_samples") if k in per}
-        ac = ac_params(None, per).replace(**extra)
+        ac, ac_axes = _ac_env_params(c, n_seeds)
         # The check's environments take the first case's actor-critic parameters (never used: the PI drives them).
         ac = jax.tree_util.tree_map(lambda a, ax: a if ax is None else jnp.concatenate([a, jnp.repeat(a[:1], n_seeds, axis=0)]),
-                                    ac, batch_axes(ac, *(AC_BATCHED + tuple(extra))))
+                                    ac, ac_axes)
         n_ac = n_cases * n_seeds
         pi = PIParams(jnp.full((n_ac + n_seeds,), kp), jnp.full((n_ac + n_seeds,), ki))
         params = EitherParams(ac, pi, jnp.arange(n_ac + n_seeds) >= n_ac)
-        axes = EitherParams(batch_axes(ac, *(AC_BATCHED + tuple(extra))), PIParams(0, 0), 0)
+        axes = EitherParams(ac_axes, PIParams(0, 0), 0)
         ac_refs = jax.tree_util.tree_map(lambda a, b: jnp.stack([a] * n_train + [b] * (n_trials - n_train), axis=1),
                                          train_refs, eval_refs)  # (C, trials, T): trained, scored, then unread
         check_refs = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n_seeds, n_trials) + a.shape), check_ref)

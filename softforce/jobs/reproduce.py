@@ -198,7 +198,9 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     # One background writer draws the plots and writes the stage records, in order: a stage's plots are drawn
     # while the next stage computes, and its record is on disk only once they are.
     with Writer() as writer:
-        writer.submit(_import_matplotlib)  # its ~1 s import, beside collect's compile
+        from ..plots import backend
+
+        writer.submit(backend)  # matplotlib's ~1 s import, beside collect's compile
         stages = Stages(out, log=log, writer=writer)
         t_start = time.time()
         timings = stages.load("timings") if stages.done("timings") else {}
@@ -361,11 +363,6 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     log(summary_text(results))
     log(f"total {time.time() - t_start:.1f} s this run; outputs in {out}/ (results.json, tables.md, *.png, controllers/)")
     return results
-
-
-def _import_matplotlib() -> None:
-    from matplotlib.backends import backend_agg  # noqa: F401
-    from matplotlib import figure  # noqa: F401
 
 
 def _evaluate_calls(cfg, cell, plant, gains, ac_best, ff, keys):
