@@ -1,9 +1,11 @@
-"""Benchmark: the seconds a reproduce spends drawing its tracking plots, with `softforce.plots.fixed_layout`
-against matplotlib's ``tight_layout`` (its peer, measured in the same run on the same data).
+"""Benchmark: the seconds softforce spends drawing its plots, with `softforce.plots.fixed_layout` and
+`softforce.plots.plain_log_labels` against matplotlib's ``tight_layout`` and its mathtext log labels (the peer,
+measured in the same run on the same data).
 
-Draws `softforce.jobs.report.write_plots` (four 5 x 2 tracking grids and the summary) and
-`softforce.plots.position_tracking` (collect's 20-trial grid at the default scale) on synthetic traces of
-3300 samples, alternating the two layouts, and prints the median of each.
+Draws `softforce.jobs.report.write_plots` (four 5 x 2 tracking grids and the summary),
+`softforce.plots.position_tracking` (collect's 20-trial grid at the default scale), both on synthetic traces of
+3300 samples, and `softforce.jobs.sweep_report.heatmaps` (the default sweep's four 8 x 8 heatmaps with log
+colour bars, on synthetic MSEs), alternating the two, and prints the median of each.
 
 Usage::
 
@@ -24,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from softforce import plots
-from softforce.jobs import report
+from softforce.jobs import report, sweep, sweep_report
 from softforce.jobs.study import CONTROLLERS, SHAPES
 
 
@@ -47,8 +49,19 @@ def _inputs(n_samples: int = 3300, n_trials: int = 20):
     return t, traces, r, rows
 
 
+def _sweep_inputs():
+    cfg = sweep.SweepConfig()
+    points = sweep.sweep_points(cfg)
+    mse = 10.0 ** np.random.default_rng(1).uniform(-1.5, 2.0, cfg.n_points)
+    return cfg, points, {"mse": mse, "status": (mse > 60.0).astype(np.int32)}
+
+
 def _tight(fig, **_):
     fig.tight_layout()
+
+
+def _mathtext_labels(fig):
+    pass  # matplotlib's own log labels (mathtext) left as they are
 
 
 def main() -> None:
@@ -57,25 +70,30 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     t, traces, r, rows = _inputs()
-    fixed = plots.fixed_layout
-    times = {"fixed_layout": {"report": [], "collect": []}, "tight_layout": {"report": [], "collect": []}}
+    cfg, points, table = _sweep_inputs()
+    fixed, plain = plots.fixed_layout, plots.plain_log_labels
+    parts = ("report", "collect", "heatmaps")
+    times = {"fixed_layout": {p: [] for p in parts}, "tight_layout": {p: [] for p in parts}}
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         report.write_plots(out, r, traces)  # warm-up: fonts, imports
         for _ in range(args.rounds):
-            for name, layout in (("tight_layout", _tight), ("fixed_layout", fixed)):
-                plots.fixed_layout = layout  # what plots.save_figure lays every grid out with
+            for name, layout, labels in (("tight_layout", _tight, _mathtext_labels), ("fixed_layout", fixed, plain)):
+                plots.fixed_layout, plots.plain_log_labels = layout, labels  # what plots.save_figure draws with
                 t0 = time.perf_counter()
                 report.write_plots(out, r, traces)
                 t1 = time.perf_counter()
                 plots.position_tracking(out / "tracking.png", t, rows, title="collected trials")
+                t2 = time.perf_counter()
+                sweep_report.heatmaps(out, cfg, points, table)
                 times[name]["report"].append(t1 - t0)
-                times[name]["collect"].append(time.perf_counter() - t1)
-        plots.fixed_layout = fixed
+                times[name]["collect"].append(t2 - t1)
+                times[name]["heatmaps"].append(time.perf_counter() - t2)
+        plots.fixed_layout, plots.plain_log_labels = fixed, plain
     med = {k: {p: statistics.median(v) for p, v in d.items()} for k, d in times.items()}
-    for part in ("report", "collect"):
+    for part in parts:
         a, b = med["fixed_layout"][part], med["tight_layout"][part]
-        print(f"{part:8s} fixed_layout {a:6.2f} s   tight_layout {b:6.2f} s   ratio {a / b:.2f}")
+        print(f"{part:8s} softforce's layout and labels {a:6.2f} s   tight_layout and mathtext {b:6.2f} s   ratio {a / b:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps({
             "date": datetime.date.today().isoformat(), "machine": f"{platform.machine()}, CPU", "rounds": args.rounds,

@@ -22,7 +22,8 @@ import numpy as np
 
 from ._io import atomic_savefig
 
-__all__ = ["Loop", "backend", "fixed_layout", "force_tracking", "hysteresis", "new_figure", "position_tracking", "save_figure"]
+__all__ = ["Loop", "backend", "fixed_layout", "force_tracking", "hysteresis", "new_figure", "plain_log_labels", "position_tracking",
+           "save_figure"]
 
 DEPTH_LABEL = "depth below the undeformed sponge top (mm)"
 FORCE_LABEL = "force (N, zeroed at trial start)"
@@ -103,12 +104,43 @@ def save_figure(fig, path, *, dpi: int = 90, margins_in: dict | None = None, rec
       >>> path.read_bytes()[1:4]
       b'PNG'
     """
+    plain_log_labels(fig)
     if margins_in is not None:
         fixed_layout(fig, **margins_in)
     elif fig.get_layout_engine() is None:
         fig.tight_layout(rect=rect)
     with atomic_savefig(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format="png")
+
+
+def plain_log_labels(fig) -> None:
+    """Label every log-scaled axis of `fig` as plain text (``1e-02``, ``1``, ``10``), not as mathtext (TeX-like powers of ten).
+
+    matplotlib's default log labels are TeX-like strings that its mathtext parser typesets, the
+    largest part of drawing a heatmap with a log colour bar (about half of `save_figure`'s time,
+    benchmarks/bench_plots.py). The same ticks are labelled, with `matplotlib.ticker.LogFormatter`
+    (the major and minor choices of matplotlib's defaults kept); an axis with a formatter of its own
+    is left as it is.
+
+    Examples:
+      >>> fig, ax = new_figure(figsize=(3, 2))
+      >>> ax.set_yscale("log")
+      >>> plain_log_labels(fig)
+      >>> type(ax.yaxis.get_major_formatter()).__name__
+      'LogFormatter'
+    """
+    from matplotlib.ticker import LogFormatter, LogFormatterSciNotation
+
+    for ax in fig.axes:
+        for axis in (ax.xaxis, ax.yaxis):
+            if axis.get_scale() != "log":
+                continue
+            for fmt, setter in ((axis.get_major_formatter(), axis.set_major_formatter),
+                                (axis.get_minor_formatter(), axis.set_minor_formatter)):
+                if type(fmt) is LogFormatterSciNotation:  # a subclass of LogFormatter: its state carries over
+                    plain = LogFormatter()
+                    plain.__dict__.update(fmt.__dict__)
+                    setter(plain)
 
 
 def fixed_layout(fig, *, left_in: float = 0.95, right_in: float = 0.15, top_in: float = 0.55, bottom_in: float = 0.5,
@@ -132,7 +164,7 @@ def fixed_layout(fig, *, left_in: float = 0.95, right_in: float = 0.15, top_in: 
       (0.0864, 0.9236)
     """
     w, h = fig.get_size_inches()
-    nrows, ncols = fig.axes[0].get_subplotspec().get_gridspec().get_geometry()
+    nrows, ncols = fig.axes[0].get_subplotspec().get_topmost_subplotspec().get_gridspec().get_geometry()
     axes_h = (h - top_in - bottom_in - (nrows - 1) * hspace_in) / nrows
     axes_w = (w - left_in - right_in - (ncols - 1) * wspace_in) / ncols
     fig.subplots_adjust(left=left_in / w, right=1 - right_in / w, top=1 - top_in / h, bottom=bottom_in / h,
@@ -213,7 +245,7 @@ def force_tracking(path, t_s, rows, *, title: str = "") -> None:
         a.legend(loc="upper right", fontsize=7)
         b.plot(t_s, ref - f, lw=0.8, color="tab:red")
         b.set_ylabel("error F_r - F (N)")
-        b.set_title(f"MSE {np.mean((ref - f) ** 2):.3g} N$^2$", fontsize=9)
+        b.set_title(f"MSE {np.mean((ref - f) ** 2):.3g} N²", fontsize=9)
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
     if title:

@@ -191,7 +191,7 @@ def plots(out: Path, cfg, points, table, nominal: dict) -> None:
     for r, ref in enumerate(cfg.references):
         shape, which = parse_reference(ref)
         m = primary_metric(shape)
-        ylabel = "mean transition (samples)" if m == "transition_mean" else "force MSE (N$^2$)"
+        ylabel = "mean transition (samples)" if m == "transition_mean" else "force MSE (N²)"
         fig, axes = new_figure(2, len(FACTORS), figsize=(4.2 * len(FACTORS), 6.4), sharex="col",
                                gridspec_kw={"height_ratios": [3, 1]})
         for fi, factor in enumerate(FACTORS):
@@ -239,7 +239,7 @@ def plots(out: Path, cfg, points, table, nominal: dict) -> None:
                 continue
             ax.step(y, np.arange(1, y.size + 1) / y.size, where="post", ls=styles.get(name, "-"), color=colors[name], label=name)
         ax.set_xscale("log")
-        ax.set_xlabel("mean transition (samples)" if m == "transition_mean" else "force MSE (N$^2$)")
+        ax.set_xlabel("mean transition (samples)" if m == "transition_mean" else "force MSE (N²)")
         ax.set_ylabel("fraction of cells")
         ax.set_title(f"{ref}: {int(sel.sum())} random cells", fontsize=9)
         ax.grid(alpha=0.3)

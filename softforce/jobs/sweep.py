@@ -63,7 +63,8 @@ from ..cells import DEFAULT_CELL, check_cell, load_cell
 from ..config import add_config_arguments, check_fields, from_args, to_dict
 from ..errors import UsageError, check_range
 from ..rollout import SafetyLimits
-from .runner import ChunkPlan, assemble, check_run_folder, run_chunks
+from ..plots import backend
+from .runner import ChunkPlan, Writer, assemble, check_run_folder, run_chunks
 from .study import KI_RANGE, KP_RANGE, REFERENCES, parse_reference
 from .sweep_eval import METRICS, make_evaluator, shard_rows, sweep_points
 from .sweep_report import best_gains, health_lines, heatmaps, write_results
@@ -234,7 +235,10 @@ def run_sweep(
         fn, sharding = evaluator()
         return fn(shard_rows(rows, sharding))
 
-    counts = run_chunks(out, plan, points, compute, keys=METRICS, progress=progress, desc="sweep", log=log)
+    with Writer() as background:
+        if plots and writer:
+            background.submit(backend)  # matplotlib's import, beside the compile and the chunks
+        counts = run_chunks(out, plan, points, compute, keys=METRICS, progress=progress, desc="sweep", log=log)
     computed, skipped = counts["computed_chunks"], counts["skipped_chunks"]
     summary = {"n_points": cfg.n_points, "n_chunks": cfg.n_chunks, "computed_chunks": computed,
                "skipped_chunks": skipped, "devices": n_dev, "csv": str(out / "results.csv"),

@@ -114,15 +114,17 @@ def heatmaps(out: Path, cfg, points, table) -> None:
         norm = LogNorm(finite.min(), finite.max()) if finite.size and finite.min() < finite.max() else None
         if cfg.controller == "P":
             ax.loglog(kp, np.where(np.isfinite(val), val, np.nan), "o-")
-            ax.plot(kp[failed > 0], np.full((failed > 0).sum(), np.nanmax(val) if finite.size else 1.0), "rx", label="failed")
+            if (failed > 0).any():
+                ax.plot(kp[failed > 0], np.full((failed > 0).sum(), np.nanmax(val) if finite.size else 1.0), "rx", label="failed")
             ax.set_xlabel("kp (m/s per N)")
-            ax.set_ylabel("mean MSE (N$^2$)")
+            ax.set_ylabel("mean MSE (N²)")
         elif cfg.n_random:
             sc = ax.scatter(ki, kp, c=np.where(np.isfinite(val), val, np.nan), norm=norm, cmap="viridis", s=30)
-            ax.scatter(ki[failed > 0], kp[failed > 0], marker="x", c="red", s=30, label="failed")
+            if (failed > 0).any():
+                ax.scatter(ki[failed > 0], kp[failed > 0], marker="x", c="red", s=30, label="failed")
             ax.set_xscale("log")
             ax.set_yscale("log")
-            fig.colorbar(sc, ax=ax, label="mean MSE (N$^2$)")
+            fig.colorbar(sc, ax=ax, label="mean MSE (N²)")
             ax.set_xlabel("ki (m/s per N s)")
             ax.set_ylabel("kp (m/s per N)")
         else:
@@ -136,11 +138,14 @@ def heatmaps(out: Path, cfg, points, table) -> None:
             if np.isfinite(grid).any():
                 j = np.unravel_index(np.nanargmin(grid), grid.shape)
                 ax.plot(j[1], j[0], "w*", ms=12, label="best")
-            fig.colorbar(im, ax=ax, label="mean MSE (N$^2$)")
+            fig.colorbar(im, ax=ax, label="mean MSE (N²)")
             ax.set_xlabel("ki (m/s per N s)")
             ax.set_ylabel("kp (m/s per N)")
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="upper left", fontsize=7)
         n_avg = len(cfg.stiffness_scales) * len(cfg.recovery_scales) * cfg.n_seeds
         ax.set_title(f"{cfg.controller}, {name} reference: MSE, mean of {n_avg} sponge x seed rollouts", fontsize=9)
-        save_figure(fig, out / f"heatmap_{name.replace('/', '_')}.png")
+        margins = {"left_in": 0.85, "top_in": 0.35, "bottom_in": 0.55, "right_in": 0.15}  # tight_layout's, without its pass
+        if cfg.controller != "P":
+            margins |= {"right_in": 0.7} | ({} if cfg.n_random else {"bottom_in": 0.9})  # the colour bar's label; rotated ticks
+        save_figure(fig, out / f"heatmap_{name.replace('/', '_')}.png", margins_in=margins)

@@ -53,9 +53,9 @@ from .._io import OutputLock, atomic_write_json, write_manifest
 from ..cells import DEFAULT_CELL, check_cell, load_cell
 from ..config import add_config_arguments, check_fields, from_args, to_dict
 from ..errors import UsageError, check_range
-from ..plots import new_figure, save_figure
+from ..plots import backend, new_figure, save_figure
 from ..rollout import rollout
-from .runner import check_run_folder, file_digest
+from .runner import Writer, check_run_folder, file_digest
 from .study import KI_RANGE, KP_RANGE, load_feedforward, model_folder, parse_reference
 from .tune_eval import benchmark, evaluate
 from .tune_grad import (
@@ -178,7 +178,7 @@ def _plot_history(path: Path, res: TuneResult) -> None:
     fig, axes = new_figure(1, 2, figsize=(10, 3.8))
     axes[0].semilogy(res.history["cost"])
     axes[0].set_xlabel("Adam step")
-    axes[0].set_ylabel("batch MSE (N$^2$)")
+    axes[0].set_ylabel("batch MSE (N²)")
     axes[1].semilogy(res.history["kp_mps_per_n"], label="kp (m/s per N)")
     if any(res.history["ki_mps_per_ns"]):
         axes[1].semilogy(res.history["ki_mps_per_ns"], label="ki (m/s per N s)")
@@ -276,14 +276,17 @@ def main(args) -> int:
         raise UsageError("--benchmark compares P/PI gains with the grid search; drop --model")
     ff = load_feedforward(model_folder(args.model)) if args.model else None
     out = Path(args.out)
-    with OutputLock(out):
+    with OutputLock(out), Writer() as writer:  # the PNGs are drawn in the background while the report computes
         inputs = {"model_sha256": file_digest(model_folder(args.model)) if args.model else None,
                   "gradient_seeds": args.gradient_seeds, "benchmark": bool(args.benchmark)}
         check_run_folder(out, {"config.json": to_dict(cfg)}, what="a tune run", inputs=inputs)
         write_manifest(out, to_dict(cfg) | {"model": args.model}, seed=cfg.seed)
+        writer.submit(backend)  # matplotlib's import, beside the compiles
         cell = load_cell(cfg.cell)
         cell.save(out / "cell.json")
         res = tune(cfg, ff=ff, progress=True)
+        writer.submit(_plot_history, out / "history.png", res)
+        writer.submit(_plot_tracking, out / "tracking.png", cfg, res, ff)
         with progress_bar(total=3, desc="report", unit="stage") as bar:  # held-out cost, gradient statistics at start and end
             keys = jax.random.split(jax.random.key(10_000 + cfg.seed), 8)
             held = evaluate(cfg, res.gains, keys, ff=ff)
@@ -295,9 +298,8 @@ def main(args) -> int:
         doc = {"gains": res.gains, "heldout_cost": float(held.mean()), "heldout_seeds": 8, "rollouts": res.rollouts,
                "wall_s": res.wall_s, "compile_s": res.compile_s, "skipped_steps": res.skipped_steps,
                "gradient_statistics": stats, "history": res.history, "config": to_dict(cfg), "cell": cell.to_dict()}
+        writer.wait()  # tuned.json, the finished run's record, comes after its plots
         atomic_write_json(out / "tuned.json", doc)
-        _plot_history(out / "history.png", res)
-        _plot_tracking(out / "tracking.png", cfg, res, ff)
         g = res.gains
         print(f"tuned {cfg.controller}{'+FF' if ff else ''}: kp={g['kp_mps_per_n']:.4g} m/s/N, ki={g['ki_mps_per_ns']:.4g} m/s/Ns"
               + (f", ff_scale={g['ff_scale']:.3g}" if "ff_scale" in g else "")
