@@ -16,6 +16,12 @@ Usage::
 Prints one row per run and, for each round, three ratios to the cold run: the warm run's wall time, its
 compile seconds against the cold run's, and its wall time less its compile seconds (start, imports and the
 work, which no cache removes: the floor of the first ratio); ``--out`` writes it all as JSON.
+
+Each run also accounts for its time by phase: the seconds to import ``softforce.cli`` (the interpreter's
+start excluded), and JAX's own tracing, lowering and XLA seconds (``jax.monitoring`` durations, summed over
+threads: with programs compiled in parallel they can add up to more than the wall time), and for a warm run
+the part of XLA's seconds spent loading executables from the cache. ``sweep-default`` and ``tune-default``
+are the commands with their defaults, as a user first runs them.
 """
 
 from __future__ import annotations
@@ -38,8 +44,32 @@ COMMANDS = {
     "tune": ["tune", "--steps", "300", "--iterations", "5", "--batch", "1", "--gradient-seeds", "2", "--no-progress"],
     "reproduce": ["reproduce", "--scale", "tiny"],
     "reproduce-cpu": ["reproduce"],
+    "sweep-default": ["sweep", "--no-progress"],
+    "tune-default": ["tune", "--no-progress"],
 }
 """The commands measured (``--out DIR`` is added), small enough for a 2-core CPU (``reproduce-cpu``: the default run)."""
+
+_PROBE = """
+import json, sys, threading, time
+t0 = time.perf_counter()
+from jax import monitoring
+phases, lock = {}, threading.Lock()
+def _on(event, duration_s, **_):
+    with lock:
+        phases[event] = phases.get(event, 0.0) + duration_s
+monitoring.register_event_duration_secs_listener(_on)
+from softforce import cli
+t1 = time.perf_counter()
+try:
+    status = cli.main(sys.argv[1:])
+finally:
+    names = {"/jax/core/compile/jaxpr_trace_duration": "trace_s", "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+             "/jax/core/compile/backend_compile_duration": "xla_s", "/jax/compilation_cache/cache_retrieval_time_sec": "load_s"}
+    doc = {v: round(phases.get(k, 0.0), 3) for k, v in names.items()} | {"import_s": round(t1 - t0, 3)}
+    print("BENCH_PHASES " + json.dumps(doc), file=sys.stderr, flush=True)
+sys.exit(status)
+"""
+"""What each run executes (``python -c _PROBE <command>``): ``softforce.cli.main``, with JAX's compile durations summed."""
 
 _LINE = re.compile(r"compilation: ([0-9.]+) s \((\d+) programs, (\d+) from the cache\)")
 _TIMINGS = ("timings_s", "wall_s", "compile_s")
@@ -66,14 +96,16 @@ def run(name: str, out: Path, cache: Path) -> dict:
     env["SOFTFORCE_CACHE_DIR"] = str(cache)
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, "-m", "softforce", *COMMANDS[name], "--out", str(out)], env=env,
+    p = subprocess.run([sys.executable, "-c", _PROBE, *COMMANDS[name], "--out", str(out)], env=env,
                        capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if p.returncode != 0:
         raise SystemExit(f"softforce {name} failed (exit {p.returncode}):\n{p.stderr[-3000:]}")
     m = _LINE.findall(p.stdout)
     compile_s, programs, hits = (float(m[-1][0]), int(m[-1][1]), int(m[-1][2])) if m else (float("nan"), -1, -1)
-    return {"wall_s": wall, "compile_s": compile_s, "programs": programs, "cache_hits": hits, "load_before": load}
+    phases = [json.loads(line.split(" ", 1)[1]) for line in p.stderr.splitlines() if line.startswith("BENCH_PHASES ")]
+    return {"wall_s": wall, "compile_s": compile_s, "programs": programs, "cache_hits": hits, "load_before": load,
+            "phases": phases[-1] if phases else {}}
 
 
 def bench(names, rounds: int) -> list[dict]:
@@ -95,9 +127,13 @@ def bench(names, rounds: int) -> list[dict]:
             rows.append(row)
             for kind in ("cold", "warm"):
                 x = row[kind]
-                print(f"{name:9s} round {r + 1} {kind}: {x['wall_s']:6.1f} s wall, compilation {x['compile_s']:5.1f} s "
+                print(f"{name:13s} round {r + 1} {kind}: {x['wall_s']:6.1f} s wall, compilation {x['compile_s']:5.1f} s "
                       f"({x['programs']} programs, {x['cache_hits']} from the cache), load {x['load_before']:.1f}", flush=True)
-            print(f"{name:9s} round {r + 1} warm/cold {row['ratio']:.2f} (compiling {row['compile_ratio']:.2f}; the rest of "
+                ph = x["phases"]
+                print(f"{'':13s} phases: import {ph.get('import_s', float('nan')):.2f} s, trace {ph.get('trace_s', float('nan')):.2f} s, "
+                      f"lower {ph.get('lower_s', float('nan')):.2f} s, XLA {ph.get('xla_s', float('nan')):.2f} s "
+                      f"(loading from the cache {ph.get('load_s', float('nan')):.2f} s)", flush=True)
+            print(f"{name:13s} round {r + 1} warm/cold {row['ratio']:.2f} (compiling {row['compile_ratio']:.2f}; the rest of "
                   f"the warm run alone {row['floor_ratio']:.2f}); same results: {same}; cache {size / 2**20:.1f} MiB", flush=True)
     return rows
 

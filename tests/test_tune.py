@@ -149,6 +149,22 @@ def test_cli_tune_writes_report(tmp_path, capsys):
     assert "tuned PI" in capsys.readouterr().out
 
 
+def test_cli_tune_writes_tuned_json_only_after_its_plots(tmp_path, monkeypatch):
+    """The PNGs are drawn in the background while the report computes; a failed one leaves no tuned.json (the run's record)."""
+    from softforce.jobs import tune as tune_job
+
+    def broken(*_):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(tune_job, "_plot_tracking", broken)
+    out = tmp_path / "t"
+    with pytest.raises(OSError, match="disk full"):
+        tune_job.main(cli.build_parser().parse_args(
+            ["tune", "--out", str(out), "--steps", "100", "--iterations", "3", "--batch", "1", "--gradient-seeds", "2",
+             "--stiffness-range", "0.8,1.25"]))
+    assert (out / "history.png").exists() and not (out / "tuned.json").exists()
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
