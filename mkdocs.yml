@@ -106,6 +106,7 @@ nav:
       - Identify a sponge: howto/identify.md
       - Calibrate the simulated cell to your robot: howto/calibrate-your-cell.md
       - On a GPU, several GPUs or hosts: howto/gpu-and-multi-gpu.md
+      - Rerun without recompiling: howto/fast-reruns.md
       - Take a controller to a real UR10: robot.md
       - Render a rollout to GIF or MP4: render.md
   - The study in simulation:

@@ -11,6 +11,8 @@ The public API, re-exported from the modules where each concept lives:
   `rollout_trials_batch` (with `batch_axes`), `SafetyLimits`
 * the real-time loop: `OnlineController`, `save_controller`, `load_controller` (`softforce.online`);
   robots `SimulatedRobot`, `RTDERobot` (`softforce.robot`)
+* compiling: `enable_compilation_cache` (JAX's persistent cache in the command line's per-user folder, for
+  scripts), `compile_stats` (this process's compiles and their seconds); docs/howto/fast-reruns.md
 
 Imported before JAX, softforce keeps XLA's C++ log to fatal errors; imported, it lowers JAX's threefry
 hash on the CPU unrolled, as on other backends (same bits, faster programs; `softforce._startup`).
@@ -21,6 +23,8 @@ from . import _startup
 _startup.configure()  # before anything imports JAX: XLA reads its log level once
 
 from ._version import __version__
+
+from ._cache import CompileStats, compile_stats, enable_compilation_cache
 
 from . import contact, control, metrics, online, robot, signal, trajectories
 from .contact import HuntCrossley, HystereticSponge, KelvinVoigt, default_sponge, simulate_indentation
@@ -59,6 +63,7 @@ __all__ = [
     "ActorCriticController",
     "ActorCriticParams",
     "AxisPlant",
+    "CompileStats",
     "ComplianceController",
     "ComplianceParams",
     "ControlInput",
@@ -98,6 +103,8 @@ __all__ = [
     "rollout_trials",
     "rollout_trials_batch",
     "batch_axes",
+    "compile_stats",
+    "enable_compilation_cache",
     "save_controller",
     "signal",
     "simulate_indentation",

@@ -75,8 +75,9 @@ _ROLLOUT = textwrap.dedent(
     """
     import json, sys
     import jax, numpy as np
-    from softforce._cache import compile_stats, enable_compilation_cache
-    enable_compilation_cache(sys.argv[1])
+    import softforce as sf
+    sf.enable_compilation_cache(sys.argv[1])  # the public names a script uses (docs/howto/fast-reruns.md)
+    compile_stats = sf.compile_stats
     from softforce import trajectories as tr
     from softforce.control import PIController, PIParams
     from softforce.plants import AxisPlant
