@@ -50,7 +50,7 @@ COMMANDS = (
 )
 """(module of softforce, subcommand, one-line help) of every subcommand but ``info``."""
 
-_INTERNAL = frozenset({"help", "debug", "config", "print_config", "command"})
+_INTERNAL = frozenset({"help", "debug", "no_cache", "config", "print_config", "command"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,6 +200,11 @@ def _defer_required(p: argparse.ArgumentParser) -> None:
     p.usage = usage.replace("%", "%%")
 
 
+_NO_CACHE_HELP = ("compile every program afresh: neither load from nor write to the persistent compilation cache "
+                  "($SOFTFORCE_CACHE_DIR, else $XDG_CACHE_HOME/softforce/jax or ~/.cache/softforce/jax; SOFTFORCE_NO_CACHE=1 "
+                  "does the same for every command; default: off, the cache is used)")
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The ``softforce`` parser with one subparser per subcommand.
 
@@ -212,6 +217,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         description="Differentiable simulation and data-driven force control of a UR10 pressing a sponge.",
     )
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    parser.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS, help=_NO_CACHE_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for cmd in _subcommands(command):
         if cmd.stub:
@@ -228,6 +234,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         if cmd.name != "info" and "--no-progress" not in p._option_string_actions:  # see softforce.jobs.progress
             p.add_argument("--no-progress", action="store_true",
                            help="no progress bars (there are none either where stderr is not a terminal)")
+        if cmd.name != "info":  # taken out of the arguments before they are parsed (`main`): listed here for --help
+            p.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS, help=_NO_CACHE_HELP)
         if "--out" in p._option_string_actions and "--overwrite" not in p._option_string_actions:  # see softforce._io.OutputLock
             p.add_argument("--overwrite", action="store_true",
                            help="replace what --out holds (another run, or one with other settings): its previous outputs "

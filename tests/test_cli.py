@@ -385,6 +385,7 @@ def test_help_of_every_command(name, capsys):
     for f in dataclasses.fields(cmd.config_class):
         assert "--" + f.name.replace("_", "-") in out, f.name
     assert "--config FILE" in out and "--print-config" in out
+    assert "--no-cache" in out  # taken out before parsing (anywhere on the line), listed all the same
 
 
 def _print_config(capsys, *argv) -> dict:

@@ -90,8 +90,8 @@ DEFAULT_GAINS = {
     ("P", "step"): (6.4e-3, 0.0),
     ("PI", "step"): (3.7e-3, 1.9e-3),
 }
-"""(kp m/s per N, ki m/s per N s) per (controller, reference shape): the tuned gains of the CPU
-reproduction (``docs/results/reproduce_cpu_results.json``), rounded."""
+"""(kp m/s per N, ki m/s per N s) per (controller, reference shape): the tuned gains of a CPU
+reproduction (``softforce reproduce --scale cpu``), rounded."""
 
 
 # ---------------------------------------------------------------------------------------------

@@ -549,7 +549,8 @@ def add_arguments(p) -> None:
       ('tiny', False)
     """
     p.add_argument("--out", required=True, metavar="DIR",
-                   help="output folder (results.json, tables.md, *.png, config.json); a rerun into it resumes finished stages")
+                   help="output folder (results.json, tables.md, *.png, controllers/, data/, train/, stages/, cell.json, config.json, manifest.json); "
+                        "a rerun into it resumes finished stages")
     add_config_arguments(p, ReproduceConfig, aliases={"n_candidates": ["--candidates"]}, presets=("scale", SCALES))
 
 

@@ -464,7 +464,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
       p: the parser to add them to.
     """
     p.add_argument("--out", required=True, metavar="DIR",
-                   help="output folder (results.csv, summary.json, *.png, cell.json, config.json); a rerun with the same options resumes")
+                   help="output folder (results.csv, summary.json, *.png, cell.json, config.json, gains.json, manifest.json); a rerun with the same options resumes")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (a tqdm bar over the chunks otherwise)")
     add_config_arguments(

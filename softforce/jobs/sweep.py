@@ -300,7 +300,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
       ((0.0001, 0.001, 0.01), 4)
     """
     p.add_argument("--out", required=True, metavar="DIR",
-                   help="output folder (results.csv, summary.json, heatmaps, cell.json, config.json); a rerun with the same options resumes")
+                   help="output folder (results.csv, summary.json, heatmaps, cell.json, config.json, manifest.json, chunks/); a rerun with the same options resumes")
     p.add_argument("--no-plots", action="store_true", help="skip the heatmap PNGs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     g = p.add_argument_group("several hosts (jax.distributed; see docs/beyond.md)")
