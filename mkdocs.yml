@@ -179,4 +179,5 @@ nav:
           - Configuration: api/config.md
           - Errors: api/errors.md
           - Timing: api/timing.md
+          - Compiling: api/compiling.md
           - Assets: api/assets.md
