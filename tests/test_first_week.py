@@ -151,6 +151,23 @@ def test_overwrite_keeps_the_runs_inputs_and_files_that_were_there_first(logs, t
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
 
 
+def test_a_cell_file_whose_notes_changed_is_the_same_run_and_a_changed_parameter_is_not(tmp_path):
+    """A newer softforce may describe a cell in other words (its description and sources): a run folder made with the
+    older text resumes, and takes the new text; a changed parameter of the cell is another run."""
+    from softforce.cells import load_cell
+
+    cell = load_cell("study").to_dict()
+    out = tmp_path / "sweep"
+    out.mkdir()
+    older = cell | {"sources": {**cell["sources"], "latency_steps": "an older note"}, "description": "older words"}
+    check_run_folder(out, {"config.json": {"x": 1}, "cell.json": older}, what="a sweep")
+    check_run_folder(out, {"config.json": {"x": 1}, "cell.json": cell}, what="a sweep")  # resumes
+    assert json.loads((out / "cell.json").read_text()) == json.loads(json.dumps(cell))
+    slower = cell | {"latency_steps": cell["latency_steps"] + 1}
+    with pytest.raises(UsageError, match=r"holds a sweep with other settings \(.*cell.json\)"):
+        check_run_folder(out, {"config.json": {"x": 1}, "cell.json": slower}, what="a sweep")
+
+
 def test_render_refuses_a_clip_made_with_other_settings(tmp_path, capsys):
     from softforce.jobs import render
 

@@ -190,8 +190,9 @@ def check_run_folder(out: str | os.PathLike, documents: dict[str, object], *, wh
       inputs: JSON-ready identity of what the run reads (content digests of its logs, say; see
         `file_digest`), kept in the claim; another run's inputs are refused.
       compatible: ``compatible(name, old, new)``: whether the document `name` on disk (`old`)
-        may be continued as `new` (training to more epochs, say); default: equal. A compatible
-        but different document is rewritten.
+        may be continued as `new` (training to more epochs, say); default: equal. A ``cell.json``
+        that differs only in its notes (`CELL_NOTES`) is the same run. A compatible but different
+        document is rewritten.
 
     Raises:
       UsageError: the folder holds another run (or an unreadable claim or document): one line.
@@ -228,6 +229,7 @@ def check_run_folder(out: str | os.PathLike, documents: dict[str, object], *, wh
         if other:
             raise UsageError(f"{out} holds a run of softforce {other} (its manifest.json), not {what}; {_HOW}")
     compatible = compatible or (lambda name, old, new: old == new)
+    same_run = lambda name, old, new: compatible(name, old, new) or _same_cell_but_notes(name, old, new)  # noqa: E731
     rewrite = []
     for name, obj in documents.items():
         path = out / name
@@ -238,7 +240,7 @@ def check_run_folder(out: str | os.PathLike, documents: dict[str, object], *, wh
         except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
             raise UsageError(f"{out} holds {what} whose {path} is unreadable ({type(e).__name__}); {_HOW}") from None
         new = _json_ready(obj)
-        if not compatible(name, old, new):
+        if not same_run(name, old, new):
             raise UsageError(f"{out} holds {what} with other settings ({path}); use another --out, {resume_with} to resume, "
                              f"or --overwrite to replace it")
         if old != new:
@@ -254,6 +256,18 @@ def check_run_folder(out: str | os.PathLike, documents: dict[str, object], *, wh
     for name, obj in documents.items():
         if name in rewrite or not (out / name).exists():
             atomic_write_json(out / name, obj)
+
+
+CELL_NOTES = ("description", "sources")
+"""The fields of a ``cell.json`` that describe the cell rather than make it: another text there is the same run."""
+
+
+def _same_cell_but_notes(name: str, old, new) -> bool:
+    """Whether `old` and `new` are one ``cell.json`` but for its notes (`CELL_NOTES`): the same simulated cell, whose
+    file a newer softforce describes in other words. The folder's copy is rewritten with the new text."""
+    if name != "cell.json" or not isinstance(old, dict) or not isinstance(new, dict):
+        return False
+    return {k: v for k, v in old.items() if k not in CELL_NOTES} == {k: v for k, v in new.items() if k not in CELL_NOTES}
 
 
 def file_digest(path: str | os.PathLike) -> str:
