@@ -408,10 +408,12 @@ def main(argv=None) -> int:
                 print(head + "\n" + to_toml(effective_config(args)), end="")
                 return 0
         # Set-up that every command shares before it runs (such as JAX's compilation cache) goes here.
+        out_action = args._parser._option_string_actions.get("--out")
+        kind = "folder" if getattr(out_action, "metavar", None) == "DIR" else "file"
+        if getattr(args, "out", None) is not None and not str(args.out).strip():  # Path("") is the working folder
+            raise UsageError(f"--out is empty: name the {kind} to write to")
         if getattr(args, "out", None) and not args._cmd.unavailable:  # checked now, before any work
-            out_action = args._parser._option_string_actions.get("--out")
-            set_cli_output(args.out, overwrite=bool(getattr(args, "overwrite", False)),
-                           kind="folder" if getattr(out_action, "metavar", None) == "DIR" else "file")
+            set_cli_output(args.out, overwrite=bool(getattr(args, "overwrite", False)), kind=kind)
         start_cli_cache(no_cache)
         collect_less()  # softforce._startup: the imports are done; tracing allocates by the million
         before = compile_stats()

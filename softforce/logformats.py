@@ -56,7 +56,7 @@ import numpy as np
 
 from .config import check_fields
 from .errors import UsageError, check_range
-from .logs import MIN_TRIAL_SAMPLES, Log, read_log, sidecar_path
+from .logs import MIN_TRIAL_SAMPLES, Log, check_magnitudes, read_log, sidecar_path
 from .timing import CONTROL_RATE_HZ
 
 __all__ = ["FORMATS", "ConvertOptions", "detect_format", "sniff_format", "read_rtde", "read_ros_csv", "convert",
@@ -442,6 +442,8 @@ def check_units(log: Log) -> None:
     src = log.source
     zmax = float(np.max(np.abs(log.z))) if log.n_samples else 0.0
     vmax = float(np.max(np.abs(log.vz_cmd))) if log.n_samples else 0.0
+    if zmax <= 0.05:
+        check_magnitudes(log)  # a force in kN, a z 1000x too small (after the millimetres below)
     if zmax > 0.05:
         msg = f"log {src}: column z reaches {zmax:.3g} m, beyond the 0.05 m a tool moves in a sponge; "
         raise UsageError(msg + ("z looks like millimetres: the schema's z is in metres (divide it by 1000)" if zmax <= 300

@@ -66,7 +66,7 @@ __all__ = [
     "Log",
     "LogConventions",
     "apply_conventions",
-    "check_conventions",
+    "check_conventions", "check_magnitudes",
     "read_log",
     "sidecar_path",
     "write_log",
@@ -261,6 +261,14 @@ MAX_TOOL_TRAVEL_M = 0.05
 """The largest ``|z|`` (m) a plausible log reaches: a tool moves a few mm, at most some cm, in a sponge."""
 MAX_COMMAND_MPS = 1.0
 """The largest ``|vz_cmd|`` (m/s) a plausible log reaches (the study's arm clamps at 0.05 m/s)."""
+MIN_PRESS_FORCE_N = 0.05
+"""A log whose tool travels `MIN_PRESS_TRAVEL_M` or more but whose ``|fz|`` never reaches this (N) did not press a
+sponge in newtons: its force is in kN, or the tool never touched (the study's sensor resolves 0.1 N)."""
+MIN_PRESS_TRAVEL_M = 1e-3
+"""The travel (m) within a trial from which a log must show its force (`MIN_PRESS_FORCE_N`)."""
+MAX_APPARENT_STIFFNESS_N_PER_M = 1e6
+"""The stiffest a log's force against its travel may look (N/m), as a cell file's stiffnesses (`softforce.cells`):
+beyond it z is too small by 1000 (metres declared as millimetres, say)."""
 CONVENTION_KEYS = ("units", "force_sign", "z_sign")
 """The sidecar keys (and `LogConventions` fields) that declare a log's units and signs."""
 
@@ -369,6 +377,44 @@ def _moving_trials(log: Log):
             yield z, v, f
 
 
+def check_magnitudes(log: Log, *, declared_units: str | None = None) -> None:
+    """Refuse a log whose force and travel are not those of a tool pressing a sponge, in N and m.
+
+    Two checks over the trials that move: a tool that travels `MIN_PRESS_TRAVEL_M` or more while ``|fz|``
+    never reaches `MIN_PRESS_FORCE_N` (a force in kN, or no contact at all), and a force that changes by
+    more than 1 N over so little travel that it would take a stiffness beyond `MAX_APPARENT_STIFFNESS_N_PER_M`
+    (z 1000x too small: a log in metres declared as millimetres). `declared_units` names the ``units``
+    the user declared, for the message.
+
+    Raises:
+      UsageError: one line naming the log, the column, what was found and the likely cause.
+
+    Examples:
+      >>> t = np.arange(400) / 125.0
+      >>> z = 0.004 * np.sin(2 * np.pi * 0.2 * t) ** 2   # m
+      >>> check_magnitudes(Log(t=t, z=z, fz=1.3 * z, vz_cmd=np.gradient(z, t), trial=np.zeros(400, int), source="run.csv"))
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: log run.csv: column fz never exceeds 0.0052 N while z travels 4 mm: the force looks like kN (the schema's fz is in N: multiply it by 1000), or the tool never touched the sponge
+    """
+    trials = list(_moving_trials(log))
+    if not trials:
+        return
+    src = f"log {log.source}"
+    travel = max(float(np.ptp(z)) for z, _, _ in trials)
+    fmax = float(np.max(np.abs(log.fz))) if log.n_samples else 0.0
+    if travel >= MIN_PRESS_TRAVEL_M and fmax < MIN_PRESS_FORCE_N:
+        raise UsageError(f"{src}: column fz never exceeds {fmax:.2g} N while z travels {travel * 1e3:.3g} mm: the force looks "
+                         f"like kN (the schema's fz is in N: multiply it by 1000), or the tool never touched the sponge")
+    stiff = [float(np.ptp(f) / np.ptp(z)) for z, _, f in trials if np.ptp(f) > 1.0]
+    if stiff and float(np.median(stiff)) > MAX_APPARENT_STIFFNESS_N_PER_M:
+        k = float(np.median(stiff))
+        why = (f"declared --units {declared_units}: is z in metres already?" if declared_units == "mm"
+               else "z looks 1000x too small (the schema's z is in m)")
+        raise UsageError(f"{src}: column fz changes by more than 1 N while z travels {travel * 1e6:.3g} um, a stiffness of "
+                         f"{k:.3g} N/m, beyond the {MAX_APPARENT_STIFFNESS_N_PER_M:g} N/m of any sponge: {why}")
+
+
 def _corr(a, b) -> float:
     a, b = a - a.mean(), b - b.mean()
     den = math.sqrt(float(a @ a) * float(b @ b))
@@ -426,6 +472,7 @@ def check_conventions(log: Log, conventions: LogConventions = None) -> None:
       softforce.errors.UsageError: log run.csv: column z reaches 3 ..., beyond the 0.05 m a tool moves in a sponge: z (and vz_cmd) look like millimetres; ...
     """
     conventions = conventions or LogConventions()
+    check_magnitudes(log, declared_units=conventions.units if conventions.length_unit is not None else None)
     src = f"log {log.source}"
     trials = list(_moving_trials(log))
     dt = 1.0 / float(log.sample_rate_hz)

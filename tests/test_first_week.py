@@ -236,6 +236,27 @@ def test_a_log_in_mm_is_refused_and_read_with_units_mm(tmp_path):
         read_log(slow)
 
 
+def test_a_force_in_kn_and_metres_declared_as_millimetres_are_refused(tmp_path, capsys):
+    """The data allow both: a tool that travels mm without a tenth of a newton, and newtons over micrometres."""
+    si = read_log(_si_log(tmp_path))
+    kn = _write(tmp_path / "kn.csv", si, fz=si.fz / 1000)
+    with pytest.raises(UsageError, match=r"column fz never exceeds \S+ N while z travels \S+ mm: the force looks like kN"):
+        read_log(kn)
+    rc, _, err = _run(capsys, "train", "--data", kn, "--out", tmp_path / "t", "--epochs", "1", *TRAIN)
+    assert rc == 2 and "the force looks like kN" in _error_line(err) and not (tmp_path / "t").exists()
+    with pytest.raises(UsageError, match=r"a stiffness of \S+ N/m, beyond the 1e\+06 N/m of any sponge: declared --units mm"):
+        read_log(_si_log(tmp_path), conventions=LogConventions(units="mm"))
+
+
+def test_an_empty_out_is_refused_not_read_as_the_working_folder(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.txt").write_text("mine")
+    for argv in (["sweep", "--kp", "1e-3", "--ki", "1e-2", "--steps", "100"], ["convert", "--in", "x.csv"]):
+        rc, _, err = _run(capsys, *argv, "--out", "")
+        assert rc == 2 and "--out is empty" in _error_line(err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.txt"]
+
+
 def test_a_log_with_t_in_ms_gets_a_hint_and_reads_with_units_ms(tmp_path):
     si = read_log(_si_log(tmp_path))
     ms = _write(tmp_path / "ms.csv", si, t=si.t * 1e3, meta={"sample_rate_hz": 125.0})
