@@ -40,6 +40,10 @@ def check_range(name: str, value, low=None, high=None, *, low_inclusive=True, hi
       Traceback (most recent call last):
       ...
       softforce.errors.UsageError: dt_s must be > 0.0 (got -1.0)
+      >>> check_range("n_trials", 0, 1, 100)  # an integer is shown as one
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: n_trials must be in [1, 100] (got 0)
     """
     import numpy as np
     import jax
@@ -52,7 +56,8 @@ def check_range(name: str, value, low=None, high=None, *, low_inclusive=True, hi
     bad_low = low is not None and np.any(arr < low if low_inclusive else arr <= low)
     bad_high = high is not None and np.any(arr > high if high_inclusive else arr >= high)
     if bad_low or bad_high:
-        raise UsageError(f"{name} must be {_range_txt(low, high, low_inclusive, high_inclusive)} (got {_fmt(arr)})")
+        got = repr(int(value)) if isinstance(value, (int, np.integer)) and not isinstance(value, bool) else _fmt(arr)
+        raise UsageError(f"{name} must be {_range_txt(low, high, low_inclusive, high_inclusive)} (got {got})")
 
 
 def _range_txt(low, high, li, hi):

@@ -395,6 +395,11 @@ def convert(paths, opts: ConvertOptions = ConvertOptions()) -> Log:
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]
     if not paths:
         raise UsageError("give at least one recording to convert")
+    for p in paths:
+        if not p.is_file():
+            raise UsageError(f"{p}: " + ("is a folder, not a recording" if p.is_dir() else "no such file"))
+        if p.stat().st_size == 0:
+            raise UsageError(f"{p}: the file is empty")
     fmt = opts.format
     if fmt == "auto":
         kinds = {p: sniff_format(p) for p in paths}

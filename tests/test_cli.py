@@ -431,7 +431,7 @@ BAD_VALUES = [
     ("collect", ["--trials", "x"], r"--n-trials/--trials: CollectConfig.n_trials must be an integer \(got 'x'\)"),
     ("train", ["--epochs", "0"], r"TrainConfig.epochs must be an integer in 1..1000000 \(got 0\)"),
     ("train", ["--hidden", "8,x"], r"TrainConfig.hidden must be a list of integers, comma-separated \(got '8,x'\)"),
-    ("reproduce", ["--eval-seeds", "0"], r"ReproduceConfig.eval_seeds must be in \[1, 4096\]"),
+    ("reproduce", ["--eval-seeds", "0"], r"ReproduceConfig.eval_seeds must be in \[2, 4096\]"),
     ("sweep", ["--kp", "-1e-3,1e-3"], r"SweepConfig.kp must be in \(0.0, 1.0\]"),
     ("sweep", ["--kp", "1e-3:x:4"], "--kp must be a comma-separated list of numbers or lo:hi:n"),
     ("tune", ["--init-kp", "-1e-3"], r"TuneConfig.init_kp must be in \(0.0, 1.0\]"),
@@ -529,7 +529,7 @@ def test_train_config_file_sets_fields_and_flags_win(tmp_path, capsys):
     assert cfg["learning_rate"] == 0.01 and cfg["cutoff_hz"] == 2.0 and cfg["scale_target"] is False and cfg["batch_size"] == 32
     path.write_text('{"learning_rate": -1}')
     assert cli.main(["train", "--config", str(path), "--print-config"]) == 2
-    assert "TrainConfig.learning_rate must be a number in (0.0, inf)" in capsys.readouterr().err
+    assert "TrainConfig.learning_rate must be a number in (0.0, 1.0]" in capsys.readouterr().err
 
 
 def test_sweep_and_tune_list_flags_and_file_lists(tmp_path, capsys):

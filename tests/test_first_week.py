@@ -257,6 +257,25 @@ def test_an_empty_out_is_refused_not_read_as_the_working_folder(tmp_path, monkey
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.txt"]
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["sweep", "--kp", "1e-3,,1e-2"], "--kp must be a comma-separated list of numbers"),  # an empty item: not dropped
+    (["sweep", "--kp", "1e-2:1e-3:3"], "0 < lo <= hi"),
+    (["robust", "--stiffness", "1,,2"], "--stiffness must be a comma-separated list of numbers"),
+    (["train", "--data", "LOG", "--learning-rate", "1e6"], "TrainConfig.learning_rate must be a number in (0.0, 1.0]"),
+    (["reproduce", "--eval-seeds", "1"], "ReproduceConfig.eval_seeds must be in [2, 4096] (got 1)"),
+    (["identify", "--data", "LOG", "--init", "INIT"], "k_eq_n_per_m must be at most 1e+06 N/m, as in a cell file"),
+    (["convert", "--in", "MISSING"], "no such file"),
+], ids=lambda a: a[0] if isinstance(a, list) else "")
+def test_implausible_or_malformed_input_is_refused_before_any_work(argv, message, logs, tmp_path, capsys):
+    init = tmp_path / "init.json"
+    init.write_text(json.dumps({"k_eq_n_per_m": 1e12, "k_branch_n_per_m": [900, 600, 600], "tau_branch_s": [0.1, 1, 10]}))
+    subs = {"LOG": logs[0], "INIT": init, "MISSING": tmp_path / "nosuch.csv"}
+    out = tmp_path / ("out.csv" if argv[0] == "convert" else "out")
+    rc, _, err = _run(capsys, *[subs.get(a, a) for a in argv], "--out", out)
+    assert rc == 2 and message in _error_line(err), err
+    assert not out.exists()
+
+
 def test_a_log_with_t_in_ms_gets_a_hint_and_reads_with_units_ms(tmp_path):
     si = read_log(_si_log(tmp_path))
     ms = _write(tmp_path / "ms.csv", si, t=si.t * 1e3, meta={"sample_rate_hz": 125.0})
@@ -322,7 +341,7 @@ def test_train_refuses_a_log_in_mm(tmp_path, capsys):
 
 def test_diverged_training_fails_against_the_persistence_baseline_unless_kept(logs, tmp_path, capsys):
     a, _ = logs
-    args = ["train", "--data", a, "--epochs", "2", "--learning-rate", "1e9", *TRAIN[:-1]]
+    args = ["train", "--data", a, "--epochs", "2", "--learning-rate", "1", *TRAIN[:-1]]
     rc, _, err = _run(capsys, *args, "--out", tmp_path / "o")
     line = _error_line(err)
     assert rc == 1 and "times that of repeating the previous velocity" in line and "--keep-worse keeps it" in line

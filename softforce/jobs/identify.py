@@ -405,6 +405,10 @@ def main(args) -> int:
     return 0
 
 
+_INIT_HIGH = {"_ns_per_m": (1e6, "N s/m"), "_n_per_m": (1e6, "N/m"), "_s": (1e4, "s")}
+"""The largest plausible starting values, by unit (the ranges of a cell file's sponge, `softforce.cells.FIELDS`)."""
+
+
 def load_init(path, cfg: IdentifyConfig) -> dict:
     """The starting guess of ``--init FILE``, checked against the law of `cfg`.
 
@@ -420,7 +424,8 @@ def load_init(path, cfg: IdentifyConfig) -> dict:
 
     Raises:
       UsageError: an unreadable file, another law, a missing or unknown parameter, a value that
-        is not positive and finite, a per-branch list of another length: one line naming it.
+        is not positive and finite or beyond a cell file's range (1e6 N/m, 1e6 N s/m, 1e4 s), a
+        per-branch list of another length: one line naming it.
 
     Examples:
       >>> import json, pathlib, tempfile
@@ -470,6 +475,9 @@ def load_init(path, cfg: IdentifyConfig) -> dict:
                              + f" (got {v!r})")
         if not np.all(np.isfinite(a)) or np.any(a <= 0):
             raise UsageError(f"{where}: {k} must be finite and > 0 (got {v!r})")
+        high = next((h for suffix, h in _INIT_HIGH.items() if k.endswith(suffix)), None)
+        if high is not None and np.any(a > high[0]):
+            raise UsageError(f"{where}: {k} must be at most {high[0]:g} {high[1]}, as in a cell file (got {v!r})")
         out[k] = a if shape else float(a)
     if not out["preload_depth_m"] < MAX_PRELOAD_DEPTH_M:
         raise UsageError(f"{where}: preload_depth_m must be below {MAX_PRELOAD_DEPTH_M:g} m (got {out['preload_depth_m']!r})")

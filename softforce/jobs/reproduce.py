@@ -89,7 +89,8 @@ class ReproduceConfig:
       epochs: training epochs of the neural model (300 in the study).
       n_candidates: candidates per controller and shape in the tuning search.
       tune_seeds: seeds each candidate is scored on.
-      eval_seeds: held-out seeds of the final evaluation (>= 5).
+      eval_seeds: held-out seeds of the final evaluation (>= 2: every finding is a paired t-test over them; the
+        default's 5 and the paper scale's 32 resolve the study's differences, 2 only runs the pipeline).
       ac_train_trials: actor-critic training episodes before evaluation (2 in the study).
       cell: the simulated cell, a name (``"study"``: calibrated to the study's measurements,
         ``"ideal"``: the quiet cell of earlier versions) or a cell file (`softforce.cells`).
@@ -125,7 +126,7 @@ class ReproduceConfig:
         check_fields(self)
         for name, high in (("collect_trials", 100000), ("epochs", 10**6), ("n_candidates", 2**20), ("tune_seeds", 4096),
                            ("eval_seeds", 4096), ("ac_train_trials", 100), ("protocol_trials", 100)):
-            check_range(f"ReproduceConfig.{name}", getattr(self, name), 1, high)
+            check_range(f"ReproduceConfig.{name}", getattr(self, name), 2 if name == "eval_seeds" else 1, high)
         check_range("ReproduceConfig.seed", self.seed, 0, 2**32 - 2)
         load_cell(self.cell)
         for name in ("tune_plant", "eval_plant"):

@@ -429,10 +429,7 @@ def _floats(text: str, name: str, unit: str, spacing: str) -> tuple[float, ...]:
             if spacing == "log":
                 return _both_sides_log(lo, hi, n) if lo > 0 else (lo,)  # lo <= 0 is refused by RobustnessConfig
             return _linear(lo, hi, n)
-        vals = tuple(float(v) for v in text.split(",") if v.strip())
-        if not vals:
-            raise ValueError
-        return vals
+        return tuple(float(v) for v in text.split(","))  # an empty item ("1,,2", "") is refused, not dropped
     except ValueError:
         raise UsageError(f"--{name} must be a comma-separated list of numbers ({unit}) or lo:hi:n with lo <= hi, n >= 1 "
                          f"(got {text!r})") from None

@@ -269,16 +269,13 @@ def _values(text: str, name: str, *, integer=False) -> tuple:
         if ":" in text:
             lo, hi, n = text.split(":")
             lo, hi, n = float(lo), float(hi), int(n)
-            if lo <= 0 or hi <= 0 or n < 1:
+            if lo <= 0 or hi < lo or n < 1:
                 raise ValueError
             return _log_grid(lo, hi, n) if n > 1 else (lo,)
-        vals = tuple(float(v) for v in text.split(",") if v.strip())
-        if not vals:
-            raise ValueError
-        return vals
+        return tuple(float(v) for v in text.split(","))  # an empty item ("1,,2", "") is refused, not dropped
     except ValueError:
         raise UsageError(
-            f"--{name} must be a comma-separated list of numbers or lo:hi:n (n log-spaced values, lo, hi > 0); got {text!r}"
+            f"--{name} must be a comma-separated list of numbers or lo:hi:n (n log-spaced values, 0 < lo <= hi); got {text!r}"
         ) from None
 
 
