@@ -209,7 +209,7 @@ def check_output_path(out, *, kind: str = "folder") -> Path:
     if kind == "folder" and out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a folder; choose a folder (it is created if missing)")
     if kind == "file" and out.is_dir():
-        raise UsageError(f"--out {out} is a folder; give a file name (such as {out / 'clip.gif'})")
+        raise UsageError(f"--out {out} is a folder; give the name of a file to write (in it, or elsewhere)")
     probe = out if kind == "folder" else out.parent
     probe = probe if str(probe) else Path(".")
     while not probe.exists():

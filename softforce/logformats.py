@@ -415,6 +415,14 @@ def convert(paths, opts: ConvertOptions = ConvertOptions()) -> Log:
             raise UsageError("the files mix formats (" + ", ".join(f"{p.name}: {k}" for p, k in kinds.items()) + ")")
         fmt = next(iter(kinds.values()))
     log = read_rtde(paths, opts) if fmt == "rtde" else read_ros_csv(paths, opts)
+    for name in ("t", "z", "fz", "vz_cmd"):
+        bad = np.flatnonzero(~np.isfinite(getattr(log, name)))
+        if bad.size:
+            i = int(bad[0])
+            more = f" and {bad.size - 1} more" if bad.size > 1 else ""
+            raise UsageError(f"{', '.join(map(str, paths))}: {name} is not finite (NaN or inf) at sample {i} (t = "
+                             f"{float(log.t[i]):.4g} s){more}: the recording holds a NaN or inf there; "
+                             f"remove those rows or repair the file")
     check_units(log)
     return log
 

@@ -367,7 +367,9 @@ def load_model(directory: str | os.PathLike, *, hidden: tuple[int, ...] | None =
     directory = Path(directory)
     path = directory / MODEL_FILE
     if not directory.is_dir():
-        raise UsageError(f"model checkpoint folder {directory} does not exist (expected {MODEL_FILE} in it)")
+        what = "is a file, not" if directory.exists() else "does not exist: expected"
+        raise UsageError(f"model checkpoint folder {directory} {what} a folder with {MODEL_FILE} in it "
+                         f"(softforce train writes one as OUT/model)")
     if not path.is_file():
         if any((directory / name).exists() for name in _OLD_FILES):
             raise UsageError(

@@ -76,7 +76,7 @@ class TrainConfig:
       epochs: passes over the training split (300).
       batch_size: minibatch size (128); the last partial batch of an epoch is dropped
         (each epoch reshuffles, so every sample is used).
-      learning_rate: Adamax learning rate (1e-3; in (0, 1]).
+      learning_rate: Adamax learning rate (1e-3).
       lr_decay: Keras time decay: lr / (1 + lr_decay * iteration) (1e-4).
       b1: Adamax first-moment decay (0.9).
       b2: Adamax second-moment decay (0.999).
@@ -140,7 +140,7 @@ class TrainConfig:
         integer("seed", 0, 2**32 - 1)
         integer("chunk_epochs", 1, 10**6)
         integer("filter_order", 1, 8)
-        number("learning_rate", 0.0, 1.0, hi_incl=True)  # Adamax on scaled targets: 1e-3; above 1 it only diverges
+        number("learning_rate", 0.0, None)
         number("lr_decay", 0.0, None, lo_incl=True)
         number("b1", 0.0, 1.0, lo_incl=True)
         number("b2", 0.0, 1.0, lo_incl=True)

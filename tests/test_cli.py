@@ -529,7 +529,7 @@ def test_train_config_file_sets_fields_and_flags_win(tmp_path, capsys):
     assert cfg["learning_rate"] == 0.01 and cfg["cutoff_hz"] == 2.0 and cfg["scale_target"] is False and cfg["batch_size"] == 32
     path.write_text('{"learning_rate": -1}')
     assert cli.main(["train", "--config", str(path), "--print-config"]) == 2
-    assert "TrainConfig.learning_rate must be a number in (0.0, 1.0]" in capsys.readouterr().err
+    assert "TrainConfig.learning_rate must be a number in (0.0, inf)" in capsys.readouterr().err
 
 
 def test_sweep_and_tune_list_flags_and_file_lists(tmp_path, capsys):

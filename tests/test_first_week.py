@@ -261,7 +261,6 @@ def test_an_empty_out_is_refused_not_read_as_the_working_folder(tmp_path, monkey
     (["sweep", "--kp", "1e-3,,1e-2"], "--kp must be a comma-separated list of numbers"),  # an empty item: not dropped
     (["sweep", "--kp", "1e-2:1e-3:3"], "0 < lo <= hi"),
     (["robust", "--stiffness", "1,,2"], "--stiffness must be a comma-separated list of numbers"),
-    (["train", "--data", "LOG", "--learning-rate", "1e6"], "TrainConfig.learning_rate must be a number in (0.0, 1.0]"),
     (["reproduce", "--eval-seeds", "1"], "ReproduceConfig.eval_seeds must be in [2, 4096] (got 1)"),
     (["identify", "--data", "LOG", "--init", "INIT"], "k_eq_n_per_m must be at most 1e+06 N/m, as in a cell file"),
     (["convert", "--in", "MISSING"], "no such file"),
@@ -341,7 +340,7 @@ def test_train_refuses_a_log_in_mm(tmp_path, capsys):
 
 def test_diverged_training_fails_against_the_persistence_baseline_unless_kept(logs, tmp_path, capsys):
     a, _ = logs
-    args = ["train", "--data", a, "--epochs", "2", "--learning-rate", "1", *TRAIN[:-1]]
+    args = ["train", "--data", a, "--epochs", "2", "--learning-rate", "1e9", *TRAIN[:-1]]
     rc, _, err = _run(capsys, *args, "--out", tmp_path / "o")
     line = _error_line(err)
     assert rc == 1 and "times that of repeating the previous velocity" in line and "--keep-worse keeps it" in line

@@ -333,7 +333,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sample-rate", dest="sample_rate", type=float, default=None, metavar="HZ",
                    help="sample rate (Hz) when the sidecar declares none (default: 125 Hz)")
     p.add_argument("--init", default=None, metavar="JSON",
-                   help="the starting guess: a params.json of an earlier identify, or a JSON object of the law's "
+                   help="the starting guess, a JSON file: a params.json of an earlier identify, or an object of the law's "
                         "parameters in physical units (as params.json's \"params\"; preload_depth_m optional) "
                         "(default: the study's default law)")
     add_log_arguments(p)

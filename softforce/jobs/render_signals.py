@@ -129,8 +129,9 @@ def load_trace(path) -> RenderTrace:
             data = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise UsageError(f"trace file {str(path)!r} does not exist") from None
-    except (OSError, ValueError) as e:
-        raise UsageError(f"trace file {str(path)!r} is not a readable .npz ({e})") from None
+    except (OSError, ValueError):
+        raise UsageError(f"trace file {str(path)!r} is not a trace: give the FILE.npz a `softforce render --out FILE` "
+                         "wrote beside its clip") from None
     missing = [k for k in _TRACE_ARRAYS if k not in data]
     if missing:
         raise UsageError(f"trace file {str(path)!r} lacks {', '.join(missing)}; needs {', '.join(_TRACE_ARRAYS)}")

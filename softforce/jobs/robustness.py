@@ -292,6 +292,12 @@ def resolve_gains(run_dir=None) -> dict:
     stages = run / "stages"
     missing = [n for n in ("tune", "tune_ac") if not (stages / f"{n}.json").is_file()]
     if missing:
+        from .._io import read_run_file
+
+        claim = read_run_file(run) or {}
+        if claim.get("what") not in (None, "a reproduce run"):
+            raise UsageError(f"--from {run} holds {claim['what']}, not a softforce reproduce output (which has stages/tune.json "
+                             "and stages/tune_ac.json)")
         raise UsageError(f"--from {run} is not a finished softforce reproduce output: stages/{missing[0]}.json is missing "
                          f"(needs stages/tune.json and stages/tune_ac.json; run `softforce reproduce --out {run}` to finish it)")
     tuned = _read_json(stages / "tune.json", "tuned gains")
