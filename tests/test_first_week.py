@@ -264,12 +264,18 @@ def test_an_empty_out_is_refused_not_read_as_the_working_folder(tmp_path, monkey
     (["reproduce", "--eval-seeds", "1"], "ReproduceConfig.eval_seeds must be in [2, 4096] (got 1)"),
     (["identify", "--data", "LOG", "--init", "INIT"], "k_eq_n_per_m must be at most 1e+06 N/m, as in a cell file"),
     (["convert", "--in", "MISSING"], "no such file"),
-], ids=lambda a: a[0] if isinstance(a, list) else "")
+    (["tune", "--model", "LOG", "--steps", "100"], "is a file, not a folder with model.ckpt in it"),
+    (["render", "--trace", "LOG"], "is not a trace: give the FILE.npz"),
+    (["robust", "--scale", "tiny", "--from", "TRAINED"], "holds a training run, not a softforce reproduce output"),
+], ids=lambda a: "-".join(a[:2]) if isinstance(a, list) else "")
 def test_implausible_or_malformed_input_is_refused_before_any_work(argv, message, logs, tmp_path, capsys):
     init = tmp_path / "init.json"
     init.write_text(json.dumps({"k_eq_n_per_m": 1e12, "k_branch_n_per_m": [900, 600, 600], "tau_branch_s": [0.1, 1, 10]}))
-    subs = {"LOG": logs[0], "INIT": init, "MISSING": tmp_path / "nosuch.csv"}
-    out = tmp_path / ("out.csv" if argv[0] == "convert" else "out")
+    trained = tmp_path / "trained"
+    trained.mkdir()
+    check_run_folder(trained, {"config.json": {"epochs": 1}}, what="a training run")
+    subs = {"LOG": logs[0], "INIT": init, "MISSING": tmp_path / "nosuch.csv", "TRAINED": trained}
+    out = tmp_path / {"convert": "out.csv", "render": "out.gif"}.get(argv[0], "out")
     rc, _, err = _run(capsys, *[subs.get(a, a) for a in argv], "--out", out)
     assert rc == 2 and message in _error_line(err), err
     assert not out.exists()
