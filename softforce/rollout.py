@@ -10,6 +10,12 @@ sticky `STATUS_NONFINITE` bit and freezes its physics, so nothing non-finite
 reaches the trace; `RolloutResult.first_bad_step` is the sample where it first
 appeared. After a vmapped batch, `failures` lists the flagged environments by index.
 
+Implausible input is refused before anything runs: every entry point checks the plant's and the
+controller's parameters (`Plant.validate`, `Controller.validate`), the `SafetyLimits` and ``n_steps``
+when they are concrete, and raises `softforce.errors.UsageError` naming the field and its range (a
+negative stiffness, a latency of 100 samples, a negative gain, a negative speed limit). Values traced
+by the caller's ``jit`` or ``vmap`` (gains swept as an argument, say) are the caller's to check.
+
 Examples:
   >>> import jax
   >>> from softforce.plants import AxisPlant
@@ -169,7 +175,7 @@ def _ref_arrays(ref, n):
         return z, z
     value, rate = jnp.asarray(ref.value, float), jnp.asarray(ref.rate, float)
     if value.shape[-1] < n:
-        raise ValueError(f"the reference has {value.shape[-1]} samples, fewer than n_steps={n}")
+        raise UsageError(f"the reference has {value.shape[-1]} samples, fewer than n_steps={n}")
     return value[..., :n], rate[..., :n]
 
 
@@ -246,9 +252,29 @@ def _loop(plant, plant_params, controller, ctrl_params, key, xs, safety, plant_s
 def _n_steps(refs, n_steps, axis=-1):
     if n_steps is None:
         if not refs:
-            raise ValueError("rollout needs n_steps or a reference")
+            raise UsageError("a rollout needs n_steps or a reference (force_ref or position_ref)")
         n_steps = int(jnp.shape(refs[0].value)[axis])
-    return n_steps
+    if isinstance(n_steps, bool) or int(n_steps) != n_steps or n_steps < 1:
+        raise UsageError(f"n_steps must be a whole number of samples >= 1 (got {n_steps!r})")
+    return int(n_steps)
+
+
+def _check_inputs(plant, plant_params, controller, ctrl_params, safety) -> None:
+    """The plant's and the controller's parameters and the safety limits, checked before tracing (`UsageError`).
+
+    Traced values (a parameter the caller's jit or vmap passes in) are skipped; the concrete ones, such as a
+    `PlantParams` built outside the jitted function, are checked once, when the rollout is traced.
+    """
+    if not isinstance(plant, Plant):
+        raise UsageError(f"plant must be a softforce plant (AxisPlant, MJXPlant; got {type(plant).__name__})")
+    if not isinstance(controller, Controller):
+        raise UsageError(f"controller must be a softforce controller (got {type(controller).__name__})")
+    plant.validate(plant_params)
+    controller.validate(ctrl_params)
+    if not isinstance(safety, SafetyLimits):
+        raise UsageError(f"safety must be a SafetyLimits (got {type(safety).__name__})")
+    check_range("SafetyLimits.max_speed_mps", safety.max_speed_mps, 0.0, None, low_inclusive=False)
+    check_range("SafetyLimits.max_force_n", safety.max_force_n, 0.0, None, low_inclusive=False)
 
 
 def rollout(
@@ -289,6 +315,7 @@ def rollout(
     so it is not repeated here). For large batches on the MJX plant, `rollout_batch` gives the same
     result as a `jax.vmap` of this function and traces several times faster.
     """
+    _check_inputs(plant, plant_params, controller, ctrl_params, safety)
     force_ref = as_reference(force_ref, name="force_ref", dt_s=plant.dt_s)
     position_ref = as_reference(position_ref, name="position_ref", dt_s=plant.dt_s)
     n_steps = _n_steps([r for r in (force_ref, position_ref) if r is not None], n_steps)
@@ -305,7 +332,7 @@ def _batched_xs(refs, n_steps, batch):
         for a in arrs:
             per_env = a.ndim == 2
             if per_env and a.shape[0] != batch:
-                raise ValueError(f"a per-environment reference has {a.shape[0]} rows for {batch} keys")
+                raise UsageError(f"a per-environment reference has {a.shape[0]} rows for {batch} keys")
             xs.append(jnp.swapaxes(a, 0, 1) if per_env else a)
             axes.append(0 if per_env else None)
     return tuple(xs), tuple(axes)
@@ -326,7 +353,7 @@ def batch_axes(params, *batched: str):
     names = {f.name for f in dataclasses.fields(params)}
     unknown = sorted(set(batched) - names)
     if unknown:
-        raise ValueError(f"{type(params).__name__} has no field {unknown[0]!r}; its fields are {sorted(names)}")
+        raise UsageError(f"{type(params).__name__} has no field {unknown[0]!r}; its fields are {sorted(names)}")
     none = jax.tree_util.tree_map(lambda _: None, params)
     return dataclasses.replace(none, **{n: 0 for n in batched})
 
@@ -383,6 +410,7 @@ def rollout_batch(
       >>> out.trace.force_n.shape, out.status.shape
       ((2, 50), (2,))
     """
+    _check_inputs(plant, plant_params, controller, ctrl_params, safety)
     batch = int(jnp.shape(keys)[0])
     force_ref = as_reference(force_ref, name="force_ref", ndims=(1, 2), dt_s=plant.dt_s)
     position_ref = as_reference(position_ref, name="position_ref", ndims=(1, 2), dt_s=plant.dt_s)
@@ -394,6 +422,9 @@ def rollout_batch(
 
 
 def _trials(plant, plant_params, controller, ctrl_params, key, force_refs, position_refs, safety, in_axes, rest_steps=0):
+    _check_inputs(plant, plant_params, controller, ctrl_params, safety)
+    if force_refs is None and position_refs is None:
+        raise UsageError("rollout_trials needs force_refs or position_refs (one reference per trial)")
     batched = in_axes is not None
     ndims = (2, 3) if batched else (2,)
     force_refs = as_reference(force_refs, name="force_refs", ndims=ndims, dt_s=plant.dt_s)

@@ -1,10 +1,13 @@
 """Closed loop on the axis plant: safety, health flags, batch invariance, determinism, trials back to back."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import softforce as sf
 from softforce import trajectories as tr
 from softforce.control import Controller, PIController, PIParams
 from softforce.plants import STATUS_NONFINITE, STATUS_PROTECTIVE_STOP, AxisPlant
@@ -147,3 +150,30 @@ def test_batch_axes_names_a_wrong_field():
 
     with pytest.raises(ValueError, match="has no field 'kp'"):
         batch_axes(PIParams(1e-3, 1e-2), "kp")
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(pp=lambda pp: pp.replace(latency_steps=100)), "PlantParams.latency_steps must be in [0, 7]"),
+    (dict(pp=lambda pp: pp.replace(contact=pp.contact.replace(k_eq_n_per_m=-1300.0))), "k_eq_n_per_m"),
+    (dict(pp=lambda pp: pp.replace(faults=pp.faults.replace(force_dropout_prob=2.0))), "force_dropout_prob must be in [0.0, 1.0]"),
+    (dict(gains=sf.PIParams(-5e-4, 5e-3)), "PIParams.kp_mps_per_n must be in [0.0, 1.0]"),
+    (dict(safety=sf.SafetyLimits(max_speed_mps=-0.05)), "SafetyLimits.max_speed_mps must be > 0.0"),
+    (dict(n_steps=0), "n_steps must be a whole number of samples >= 1"),
+    (dict(n_steps=5000), "fewer than n_steps=5000"),
+], ids=lambda c: next(iter(c)) if isinstance(c, dict) else "")
+def test_a_rollout_refuses_implausible_parameters_before_it_runs(change, message):
+    """Every entry point checks the concrete parameters it is given (traced ones are the caller's to check)."""
+    plant = sf.AxisPlant()
+    pp = change.get("pp", lambda p: p)(plant.default_params())
+    gains = change.get("gains", sf.PIParams(5e-4, 5e-3))
+    ref = sf.trajectories.study_force_reference("sinusoid", "old", n_samples=3300)
+    kw = dict(safety=change.get("safety", sf.SafetyLimits()))
+    key = jax.random.key(0)
+    with pytest.raises(sf.UsageError, match=re.escape(message)):
+        sf.rollout(plant, pp, sf.PIController(), gains, key, force_ref=ref, n_steps=change.get("n_steps", 100), **kw)
+    if "n_steps" not in change:
+        with pytest.raises(sf.UsageError, match=re.escape(message)):
+            sf.rollout_batch(plant, pp, sf.PIController(), gains, jax.random.split(key, 2), force_ref=ref, n_steps=100, **kw)
+        with pytest.raises(sf.UsageError, match=re.escape(message)):
+            sf.rollout_trials(plant, pp, sf.PIController(), gains, key, force_refs=jax.tree_util.tree_map(
+                lambda a: a[None, :100], ref), **kw)
