@@ -60,6 +60,28 @@ def check_range(name: str, value, low=None, high=None, *, low_inclusive=True, hi
         raise UsageError(f"{name} must be {_range_txt(low, high, low_inclusive, high_inclusive)} (got {got})")
 
 
+def check_whole(name: str, value) -> None:
+    """Raise `UsageError` unless every element of `value` is a whole number (a count of samples, say).
+
+    Skips silently when `value` is a JAX tracer.
+
+    Examples:
+      >>> check_whole("latency_steps", 3)
+      >>> check_whole("latency_steps", 2.5)
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: latency_steps must be a whole number (got 2.5)
+    """
+    import numpy as np
+    import jax
+
+    if isinstance(value, jax.core.Tracer):
+        return
+    arr = np.asarray(value, dtype=float)
+    if np.any(np.isfinite(arr) & (arr != np.round(arr))):
+        raise UsageError(f"{name} must be a whole number (got {_fmt(arr)})")
+
+
 def _range_txt(low, high, li, hi):
     if low is not None and high is not None:
         return f"in {'[' if li else '('}{low}, {high}{']' if hi else ')'}"

@@ -112,8 +112,18 @@ class OnlineController:
         self.t = 0
 
     def step(self, force_n, z_m, force_ref_n=0.0, z_ref_m=0.0, z_ref_rate_mps=0.0, active=True) -> float:
-        """One sample: measurements in, commanded velocity (m/s) out."""
+        """One sample: measurements in, commanded velocity (m/s) out.
+
+        Raises:
+          UsageError: a reading or reference is NaN or inf. The sample is refused and the state is kept (a NaN
+            would stay in an integrator or a filter for the rest of the trial); `run` stops the arm on one.
+        """
         x = np.array([force_n, z_m, force_ref_n, z_ref_m, z_ref_rate_mps, self.t, 1.0 if active else 0.0], np.float32)
+        if not np.all(np.isfinite(x[:5])):
+            names = ("force_n", "z_m", "force_ref_n", "z_ref_m", "z_ref_rate_mps")
+            bad = ", ".join(f"{n}={float(v)!r}" for n, v in zip(names, x[:5]) if not np.isfinite(v))
+            raise UsageError(f"OnlineController.step: a non-finite input ({bad}) at sample {self.t}: refused, the "
+                             "controller's state kept; skip the sample or stop the arm")
         self.state, v = self._step(self.state, x)
         self.t += 1
         return float(v)
@@ -123,8 +133,8 @@ def run(robot: Robot, ctrl: OnlineController, force_ref=None, position_ref=None,
         safety: SafetyLimits = SafetyLimits()) -> dict:
     """Drive `robot` with `ctrl` along a reference, with the speed clamp and protective stop.
 
-    The stop trips when the force read after a command exceeds ``safety.max_force_n`` or the
-    robot reports one itself (a ``stopped`` attribute, as `RTDERobot` has); from then on the
+    The stop trips when the force read after a command exceeds ``safety.max_force_n``, when a reading is
+    NaN or inf, or when the robot reports one itself (a ``stopped`` attribute, as `RTDERobot` has); from then on the
     command is 0 and the controller is told it is inactive (learning pauses).
 
     Returns:
@@ -142,13 +152,17 @@ def run(robot: Robot, ctrl: OnlineController, force_ref=None, position_ref=None,
     for t in range(n):
         f, z = robot.read()
         t0 = time.perf_counter()
-        v = ctrl.step(f, z, fr[t], zr[t], zrr[t], active=not stopped)
+        if not (np.isfinite(f) and np.isfinite(z)):  # a sensor glitch: a protective stop, the controller left as it was
+            stopped, v = True, 0.0
+        else:
+            v = ctrl.step(f, z, fr[t], zr[t], zrr[t], active=not stopped)
         out["step_s"][t] = time.perf_counter() - t0
         v = 0.0 if stopped else float(np.clip(v, -safety.max_speed_mps, safety.max_speed_mps))
         robot.command(v)
         out["force_n"][t], out["z_m"][t], out["v_cmd_mps"][t], out["force_ref_n"][t] = f, z, v, fr[t]
         out["stopped"][t] = stopped
-        if abs(robot.read()[0]) > safety.max_force_n or getattr(robot, "stopped", False):
+        after = robot.read()[0]
+        if not np.isfinite(after) or abs(after) > safety.max_force_n or getattr(robot, "stopped", False):
             stopped = True
     return out
 

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from .errors import check_range
+from .errors import check_range, check_whole
 
 __all__ = [
     "SensorParams",
@@ -178,5 +178,7 @@ def validate_faults(p: FaultParams, where="FaultParams") -> None:
     check_range(f"{where}.loss_m", p.loss_m, 0.0, 0.5)
     check_range(f"{where}.swap_stiffness_factor", p.swap_stiffness_factor, 0.0, 100.0, low_inclusive=False)
     check_range(f"{where}.loss_samples", p.loss_samples, 0, None)
+    check_whole(f"{where}.loss_samples", p.loss_samples)
     for name in ["slide_step", "swap_step", "loss_step"]:
         check_range(f"{where}.{name}", getattr(p, name), -1, None)
+        check_whole(f"{where}.{name} (sample)", getattr(p, name))

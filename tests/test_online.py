@@ -26,6 +26,36 @@ def test_online_loop_matches_rollout():
     np.testing.assert_allclose(log["v_cmd_mps"], np.asarray(ref_out.trace.v_cmd_mps), atol=1e-9)
 
 
+def test_a_non_finite_reading_is_refused_and_the_state_kept_and_run_stops_on_one():
+    import pytest
+
+    from softforce.errors import UsageError
+
+    ctrl = OnlineController(PIController(), PIParams(1e-3, 1e-2))
+    v = ctrl.step(1.0, 0.0, 5.0)
+    state = ctrl.state
+    with pytest.raises(UsageError, match=r"non-finite input \(force_n=nan\) at sample 1"):
+        ctrl.step(float("nan"), 0.0, 5.0)
+    assert ctrl.state is state and ctrl.t == 1
+    assert np.isfinite(ctrl.step(1.0, 0.0, 5.0)) and v != 0.0
+
+    class Glitch(SimulatedRobot):
+        n = 0
+
+        def read(self):
+            f, z = super().read()
+            self.n += 1
+            return (float("nan"), z) if self.n == 20 else (f, z)
+
+    plant = AxisPlant()
+    for glitch in (20, 21):  # the reading before the command, and the one after it (the protective stop's)
+        robot = Glitch(plant, plant.default_params(), seed=0)
+        robot.n = 20 - glitch
+        log = run(robot, OnlineController(PIController(), PIParams(1e-3, 1e-2)), REF)
+        first = int(np.flatnonzero(log["stopped"])[0])
+        assert first == 10 and np.all(log["v_cmd_mps"][first:] == 0.0) and np.any(log["v_cmd_mps"][:first] != 0.0)
+
+
 def test_actor_critic_learning_switch():
     ctrl = ActorCriticController()
     frozen = OnlineController(ctrl, ActorCriticParams(actor_lr=1e-9), learn=False)

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from .. import contact as contact_lib
-from ..errors import UsageError, check_range
+from ..errors import UsageError, check_range, check_whole
 from ..sensors import (
     FAULT_CONTACT_LOSS,
     FAULT_FORCE_DROPOUT,
@@ -141,6 +141,7 @@ def validate_params(p: PlantParams) -> None:
     check_range("PlantParams.arm.stiffness_n_per_m", p.arm.stiffness_n_per_m, 0.0, None, low_inclusive=False)
     check_range("PlantParams.arm.damping_ns_per_m", p.arm.damping_ns_per_m, 0.0, None)
     check_range("PlantParams.latency_steps", p.latency_steps, 0, MAX_LATENCY_STEPS - 1)
+    check_whole("PlantParams.latency_steps (samples)", p.latency_steps)
     check_range("PlantParams.preload_depth_m", p.preload_depth_m, 0.0, 0.05)
 
 
