@@ -300,6 +300,10 @@ def _simulate_1d(law, depth, dt_s, init_depth):
     return force, surface
 
 
+MAX_DEPTH_M = 0.1
+"""The deepest a tool goes into a sponge (m) in `simulate_indentation`: beyond it a depth is not in metres."""
+
+
 def simulate_indentation(law, depth, dt, *, initial_depth_m=None) -> Indentation:
     """Force and surface of a contact law under a prescribed tool depth trajectory.
 
@@ -324,7 +328,7 @@ def simulate_indentation(law, depth, dt, *, initial_depth_m=None) -> Indentation
       20.4
     """
     if not isinstance(dt, jax.core.Tracer):
-        check_range("dt", dt, 0.0, None, low_inclusive=False)
+        check_range("dt (s)", dt, 0.0, 1.0, low_inclusive=False)  # the study samples at 8 ms; 8 here would be ms
     if not isinstance(law, (KelvinVoigt, HuntCrossley, HystereticSponge)):
         raise UsageError(
             f"law must be KelvinVoigt, HuntCrossley or HystereticSponge (got {type(law).__name__})"
@@ -337,6 +341,13 @@ def simulate_indentation(law, depth, dt, *, initial_depth_m=None) -> Indentation
             raise UsageError("depth must have a time axis (shape (..., T)); got a scalar")
         if not np.all(np.isfinite(host)):
             raise UsageError("depth must be finite (found NaN or inf)")
+        if host.shape[-1] == 0:
+            raise UsageError("depth has no samples (its time axis is empty)")
+        if np.max(np.abs(host)) > MAX_DEPTH_M:
+            raise UsageError(f"depth reaches {np.max(np.abs(host)):.4g} m, beyond the {MAX_DEPTH_M:g} m of any sponge: "
+                             "is it in mm? depth is in m (6 mm is 0.006)")
+    if initial_depth_m is not None and not isinstance(initial_depth_m, jax.core.Tracer):
+        check_range("initial_depth_m (m; 6 mm is 0.006)", initial_depth_m, -MAX_DEPTH_M, MAX_DEPTH_M)
     force, surface = _simulate(law, depth, dt, initial_depth_m)
     return Indentation(force=force, surface=surface)
 

@@ -634,6 +634,11 @@ class ActorCriticController(Controller):
         check_range("ActorCriticParams.lr_boost", params.lr_boost, 1.0, None)
         check_range("ActorCriticParams.decay_samples", params.decay_samples, 0.0, None, low_inclusive=False)
         check_range("ActorCriticParams.learn", params.learn, 0.0, 1.0)
+        if params.actor_w is not None and not isinstance(params.actor_w, jax.core.Tracer):
+            n = np.shape(params.actor_w)[-1] if np.ndim(params.actor_w) else 1
+            if np.ndim(params.actor_w) and n != self.n_features:
+                raise UsageError(f"ActorCriticParams.actor_w must have {self.n_features} weights, one per feature of this "
+                                 f"controller (got {n})")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -143,8 +143,16 @@ def test_bad_parameters_raise(kwargs, match):
 
 
 def test_bad_dt_and_depth_raise():
-    with pytest.raises(UsageError, match="dt must be > 0"):
+    with pytest.raises(UsageError, match=r"dt \(s\) must be in \(0.0, 1.0\]"):
         contact.simulate_indentation(contact.default_sponge(), jnp.zeros(5), 0.0)
+    with pytest.raises(UsageError, match=r"dt \(s\) must be in"):
+        contact.simulate_indentation(contact.default_sponge(), jnp.zeros(5), 8.0)  # ms given as s
+    with pytest.raises(UsageError, match=r"depth reaches 6 m, beyond the 0.1 m of any sponge: is it in mm\?"):
+        contact.simulate_indentation(contact.default_sponge(), jnp.full(5, 6.0), DT)
+    with pytest.raises(UsageError, match="depth has no samples"):
+        contact.simulate_indentation(contact.default_sponge(), jnp.zeros(0), DT)
+    with pytest.raises(UsageError, match="initial_depth_m"):
+        contact.simulate_indentation(contact.default_sponge(), jnp.zeros(5), DT, initial_depth_m=float("nan"))
     with pytest.raises(UsageError, match="finite"):
         contact.simulate_indentation(contact.default_sponge(), jnp.array([0.0, jnp.nan]), DT)
     with pytest.raises(UsageError, match="KelvinVoigt, HuntCrossley or HystereticSponge"):

@@ -238,3 +238,16 @@ def test_pi_warm_start_acts_like_the_pi_inside_the_centres():
     w = jnp.asarray(ac.pi_actor_weights(3.7e-3, 3.7e-2))
     for e, i in ((0.5, 0.2), (-1.5, -0.7), (1.9, 0.9)):
         assert float(w @ ac.phi(jnp.array([e, i]))) == pytest.approx(3.7e-3 * e + 3.7e-2 * i, rel=0.02, abs=2e-5)
+
+
+
+def test_actor_critic_weights_of_another_length_are_refused():
+    import pytest
+
+    from softforce.control import ActorCriticController, ActorCriticParams
+    from softforce.errors import UsageError
+
+    ctrl = ActorCriticController()
+    with pytest.raises(UsageError, match=rf"actor_w must have {ctrl.n_features} weights"):
+        ctrl.validate(ActorCriticParams(actor_w=np.zeros(5)))
+    ctrl.validate(ActorCriticParams(actor_w=np.zeros(ctrl.n_features)))
