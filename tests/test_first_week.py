@@ -268,7 +268,10 @@ def test_an_empty_out_is_refused_not_read_as_the_working_folder(tmp_path, monkey
     (["render", "--trace", "LOG"], "is not a trace: give the FILE.npz"),
     (["robust", "--scale", "tiny", "--from", "TRAINED"], "holds a training run, not a softforce reproduce output"),
 ], ids=lambda a: "-".join(a[:2]) if isinstance(a, list) else "")
-def test_implausible_or_malformed_input_is_refused_before_any_work(argv, message, logs, tmp_path, capsys):
+def test_implausible_or_malformed_input_is_refused_before_any_work(argv, message, logs, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", ""))  # whatever a command sets is undone after the test
+    if not os.environ["MUJOCO_GL"]:
+        monkeypatch.delenv("MUJOCO_GL")
     init = tmp_path / "init.json"
     init.write_text(json.dumps({"k_eq_n_per_m": 1e12, "k_branch_n_per_m": [900, 600, 600], "tau_branch_s": [0.1, 1, 10]}))
     trained = tmp_path / "trained"

@@ -282,13 +282,13 @@ def render(out, cfg: RenderConfig = RenderConfig(), *, trace=None, backend: str 
 
     check_run_file(out, to_dict(cfg), what="softforce render", keep=[trace] if isinstance(trace, (str, os.PathLike)) else [],
                    companions=[out.with_name(out.name + suffix) for suffix in (".npz", ".cell.json")])
-    backend = gl_backend(backend)
     info = {"source": "simulated"}
     if isinstance(trace, (str, os.PathLike)):
         info = {"source": f"trace {trace}"}
-        trace = load_trace(trace)
+        trace = load_trace(trace)  # a bad file is refused before the OpenGL backend is chosen (which sets MUJOCO_GL)
     elif trace is not None:
         info = {"source": "given trace"}
+    backend = gl_backend(backend)
     if trace is None:
         trace, sim = simulate(cfg)
         info |= sim
