@@ -108,6 +108,24 @@ class Controller(abc.ABC):
     def validate(self, params) -> None:
         """Check parameters before jit (raises `UsageError`)."""
 
+    def check(self, params) -> None:
+        """`validate`, and another controller's parameters refused by name (raises `UsageError`).
+
+        Examples:
+          >>> PIController().check(PParams(1e-3))
+          Traceback (most recent call last):
+          ...
+          softforce.errors.UsageError: PIController takes PIParams, not PParams
+        """
+        try:
+            self.validate(params)
+        except AttributeError:  # a field this controller reads is not there: another controller's parameters
+            try:
+                expected = type(self.default_params()).__name__
+            except UsageError:  # no defaults (the feedforward needs a trained model)
+                expected = "its own parameters"
+            raise UsageError(f"{type(self).__name__} takes {expected}, not {type(params).__name__}") from None
+
     def default_params(self):
         """The controller's default parameter pytree (a controller that needs a trained model has none)."""
         raise UsageError(f"{type(self).__name__} has no default parameters; build them (e.g. softforce.jobs.study.make_controller)")

@@ -87,7 +87,7 @@ class OnlineController:
         if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
             raise UsageError(f"OnlineController: step must be an integer >= 0 (got {step!r})")
         self.controller, self.params = controller, params
-        controller.validate(params)
+        controller.check(params)
 
         def step_fn(state, x):
             inp = ControlInput(force_n=x[0], z_m=x[1], force_ref_n=x[2], z_ref_m=x[3], z_ref_rate_mps=x[4],
@@ -247,7 +247,7 @@ def save_controller(path: str | os.PathLike, controller, params=None, state=None
                          f"(got {type(params).__name__})")
     if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
         raise UsageError(f"save_controller: step must be an integer >= 0 (got {step!r})")
-    controller.validate(params)
+    controller.check(params)
     neural = getattr(params, "neural", None)
     header = {
         "kind": kind,
@@ -356,7 +356,7 @@ def load_controller(path: str | os.PathLike, *, learn: bool | None = None) -> On
         raise bad(f"corrupt: params {sorted(set(saved) - set(fields))} are not fields of {pcls.__name__}")
     params = pcls(**values)
     try:
-        controller.validate(params)
+        controller.check(params)
     except UsageError as e:
         raise bad(f"parameters out of range: {e}") from None
     ck.restore(params, at=("params",))  # refuses saved leaves the parameters do not account for

@@ -11,7 +11,7 @@ reaches the trace; `RolloutResult.first_bad_step` is the sample where it first
 appeared. After a vmapped batch, `failures` lists the flagged environments by index.
 
 Implausible input is refused before anything runs: every entry point checks the plant's and the
-controller's parameters (`Plant.validate`, `Controller.validate`), the `SafetyLimits` and ``n_steps``
+controller's parameters (`Plant.validate`, `Controller.check`), the `SafetyLimits` and ``n_steps``
 when they are concrete, and raises `softforce.errors.UsageError` naming the field and its range (a
 negative stiffness, a latency of 100 samples, a negative gain, a negative speed limit). Values traced
 by the caller's ``jit`` or ``vmap`` (gains swept as an argument, say) are the caller's to check.
@@ -270,7 +270,7 @@ def _check_inputs(plant, plant_params, controller, ctrl_params, safety) -> None:
     if not isinstance(controller, Controller):
         raise UsageError(f"controller must be a softforce controller (got {type(controller).__name__})")
     plant.validate(plant_params)
-    controller.validate(ctrl_params)
+    controller.check(ctrl_params)
     if not isinstance(safety, SafetyLimits):
         raise UsageError(f"safety must be a SafetyLimits (got {type(safety).__name__})")
     check_range("SafetyLimits.max_speed_mps", safety.max_speed_mps, 0.0, None, low_inclusive=False)

@@ -160,6 +160,7 @@ def test_batch_axes_names_a_wrong_field():
     (dict(safety=sf.SafetyLimits(max_speed_mps=-0.05)), "SafetyLimits.max_speed_mps must be > 0.0"),
     (dict(n_steps=0), "n_steps must be a whole number of samples >= 1"),
     (dict(n_steps=5000), "fewer than n_steps=5000"),
+    (dict(gains=sf.PParams(1e-3)), "PIController takes PIParams, not PParams"),
 ], ids=lambda c: next(iter(c)) if isinstance(c, dict) else "")
 def test_a_rollout_refuses_implausible_parameters_before_it_runs(change, message):
     """Every entry point checks the concrete parameters it is given (traced ones are the caller's to check)."""
