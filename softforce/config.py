@@ -62,13 +62,96 @@ __all__ = [
     "from_args",
     "from_dict",
     "load_config",
+    "grid",
     "load_file",
+    "parse_values",
     "to_dict",
     "to_toml",
+    "SPACINGS",
 ]
 
 CONFIG_SUFFIXES = (".toml", ".yaml", ".yml", ".json")
 """File name endings `load_file` reads."""
+
+
+SPACINGS = ("log", "log-through-1", "linear")
+"""How `grid` spaces ``n`` values from ``lo`` to ``hi``: ``log`` (geometric, ``0 < lo``), ``log-through-1``
+(geometric with 1 among them when ``lo < 1 < hi``: scales of a nominal value), ``linear``."""
+
+
+def grid(lo: float, hi: float, n: int, spacing: str = "log") -> tuple[float, ...]:
+    """``n`` values from ``lo`` to ``hi`` (both included), spaced by one of `SPACINGS`; rounded for files.
+
+    ``log`` keeps 12 significant digits, ``log-through-1`` 3 (scale factors), ``linear`` 6. One value
+    (``n = 1``) is ``lo``.
+
+    Examples:
+      >>> grid(1e-4, 1e-2, 3)
+      (0.0001, 0.001, 0.01)
+      >>> grid(0.3, 3.0, 5, "log-through-1")
+      (0.3, 0.548, 1.0, 1.73, 3.0)
+      >>> grid(0.5, 1.5, 3, "linear")
+      (0.5, 1.0, 1.5)
+    """
+    if spacing not in SPACINGS:
+        raise UsageError(f"spacing must be one of {', '.join(SPACINGS)} (got {spacing!r})")
+    if n <= 1:
+        return (float(lo),)
+    if spacing == "linear":
+        return tuple(float(f"{v:.6g}") for v in np.linspace(lo, hi, n))
+    if spacing == "log":
+        return tuple(float(f"{v:.12g}") for v in np.exp(np.linspace(np.log(lo), np.log(hi), n)))
+    if lo < 1.0 < hi:
+        k_lo = max(1, round((n - 1) * np.log(1 / lo) / np.log(hi / lo)))
+        k_hi = max(1, n - 1 - k_lo)
+        vals = np.concatenate([np.geomspace(lo, 1.0, k_lo + 1), np.geomspace(1.0, hi, k_hi + 1)[1:]])
+    else:
+        vals = np.geomspace(lo, hi, n)
+    return tuple(float(f"{v:.3g}") for v in vals)
+
+
+def parse_values(text: str, option: str, spacing: str = "log", unit: str = "") -> tuple[float, ...]:
+    """A list option's value: ``"a,b,c"`` (those numbers) or ``"lo:hi:n"`` (`grid` of ``n`` values, ``lo <= hi``).
+
+    The one parser of the commands' value lists (``softforce sweep --kp``, ``softforce robust
+    --stiffness``, ...). An empty item (``1,,2``) is refused, not dropped; a log spacing needs ``0 < lo``.
+    Ranges of the values themselves are the config's to check.
+
+    Args:
+      text: what was typed.
+      option: the option's name without dashes, for the message.
+      spacing: one of `SPACINGS`, for ``lo:hi:n``.
+      unit: the values' unit, named in the message.
+
+    Raises:
+      UsageError: one line naming the option, both forms and what was typed.
+
+    Examples:
+      >>> parse_values("1e-4:1e-2:3", "kp")
+      (0.0001, 0.001, 0.01)
+      >>> parse_values("0.5,1", "stiffness", "linear")
+      (0.5, 1.0)
+      >>> parse_values("1e-2:1e-3:3", "kp", unit="m/s per N")
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: --kp must be a comma-separated list of numbers (m/s per N) or lo:hi:n (n log-spaced values, 0 < lo <= hi, n >= 1); got '1e-2:1e-3:3'
+    """
+    if spacing not in SPACINGS:
+        raise UsageError(f"spacing must be one of {', '.join(SPACINGS)} (got {spacing!r})")
+    try:
+        if ":" in text:
+            lo, hi, n = text.split(":")
+            lo, hi, n = float(lo), float(hi), int(n)
+            if not (math.isfinite(lo) and math.isfinite(hi)) or hi < lo or n < 1 or (spacing != "linear" and lo <= 0):
+                raise ValueError
+            return grid(lo, hi, n, spacing)
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        kind = {"log": "log-spaced values", "log-through-1": "log-spaced values with 1 among them",
+                "linear": "linearly spaced values"}[spacing]
+        bounds = "lo <= hi" if spacing == "linear" else "0 < lo <= hi"
+        raise UsageError(f"--{option} must be a comma-separated list of numbers{f' ({unit})' if unit else ''} or lo:hi:n "
+                         f"(n {kind}, {bounds}, n >= 1); got {text!r}") from None
 
 
 def to_dict(cfg) -> dict:

@@ -29,9 +29,10 @@ can come from the pose's derivative instead (``velocity="pose-derivative"``, for
 sidecar then says ``vz_cmd_is_measured``, and `softforce calibrate`, which replays commands,
 refuses the log.
 
-`check_units` finds the likely unit and sign mistakes in a log (z in mm, vz_cmd in mm/s, the
-command's or the force's sign flipped); `read_log_checked` also names a time column in ms, us
-or ns and a recording that still needs converting.
+A converted log's units and signs are checked by `softforce.logs.check_conventions` (z in mm,
+vz_cmd in mm/s, the command's or the force's sign flipped), with the `convert` options that mend
+them; `read_log_checked` also names a time column in ms, us or ns and a recording that still
+needs converting.
 
 Examples:
   >>> detect_format(["timestamp", "actual_TCP_pose_0", "actual_TCP_force_0"])
@@ -56,11 +57,11 @@ import numpy as np
 
 from .config import check_fields
 from .errors import UsageError, check_range
-from .logs import MIN_TRIAL_SAMPLES, Log, check_magnitudes, read_log, sidecar_path
+from .logs import MIN_TRIAL_SAMPLES, Log, check_conventions, read_log, sidecar_path
 from .timing import CONTROL_RATE_HZ
 
 __all__ = ["FORMATS", "ConvertOptions", "detect_format", "sniff_format", "read_rtde", "read_ros_csv", "convert",
-           "check_units", "read_log_checked", "RTDE_VARIABLES"]
+           "read_log_checked", "RTDE_VARIABLES"]
 
 FORMATS = ("auto", "rtde", "ros-csv")
 """The ``format`` values: ``auto`` (from the header), ``rtde`` (ur-rtde), ``ros-csv`` (ROS topics)."""
@@ -423,67 +424,8 @@ def convert(paths, opts: ConvertOptions = ConvertOptions()) -> Log:
             raise UsageError(f"{', '.join(map(str, paths))}: {name} is not finite (NaN or inf) at sample {i} (t = "
                              f"{float(log.t[i]):.4g} s){more}: the recording holds a NaN or inf there; "
                              f"remove those rows or repair the file")
-    check_units(log)
+    check_conventions(log, remedy="convert")
     return log
-
-
-def _moving(log: Log):
-    for _, s in log.trial_slices():
-        z, v = log.z[s], log.vz_cmd[s]
-        if np.ptp(z) > 2e-4 and np.ptp(v) > 0:
-            yield z, v, log.fz[s]
-
-
-def check_units(log: Log) -> None:
-    """Refuse a log whose units or signs look wrong, naming the column and the likely mistake.
-
-    Checks: ``z`` beyond 0.05 m (millimetres?), ``vz_cmd`` beyond 1 m/s (mm/s?), the command's
-    integral against the position (1000x: mm/s for m/s), the command's sign against the motion,
-    and the force's sign against the press (compressive positive). Logs without motion pass.
-
-    Raises:
-      UsageError: one line naming the column, what was found and what the schema expects.
-
-    Examples:
-      >>> t = np.arange(400) / 125.0
-      >>> z = 3.0 * np.sin(2 * np.pi * 0.2 * t)    # mm, not m
-      >>> check_units(Log(t=t, z=z, fz=1.5 * z, vz_cmd=np.gradient(z, t), trial=np.zeros(400, int), source="run.csv"))
-      Traceback (most recent call last):
-      ...
-      softforce.errors.UsageError: log run.csv: column z reaches 3 m, beyond the 0.05 m a tool moves in a sponge; z looks like millimetres: the schema's z is in metres (divide it by 1000)
-    """
-    src = log.source
-    zmax = float(np.max(np.abs(log.z))) if log.n_samples else 0.0
-    vmax = float(np.max(np.abs(log.vz_cmd))) if log.n_samples else 0.0
-    if zmax <= 0.05:
-        check_magnitudes(log)  # a force in kN, a z 1000x too small (after the millimetres below)
-    if zmax > 0.05:
-        msg = f"log {src}: column z reaches {zmax:.3g} m, beyond the 0.05 m a tool moves in a sponge; "
-        raise UsageError(msg + ("z looks like millimetres: the schema's z is in metres (divide it by 1000)" if zmax <= 300
-                                else "the schema's z is in metres"))
-    if vmax > 1.0:
-        raise UsageError(f"log {src}: column vz_cmd reaches {vmax:g} m/s, beyond the arm's 0.05 m/s speed clamp; "
-                         "vz_cmd looks like mm/s: the schema's vz_cmd is in m/s (divide it by 1000)")
-    ratios, corr_v, corr_f = [], [], []
-    dt = 1.0 / float(log.sample_rate_hz)
-    for z, v, f in _moving(log):
-        iv = np.cumsum(v) * dt
-        ratios.append(np.ptp(iv) / np.ptp(z))
-        corr_v.append(np.corrcoef(iv - iv.mean(), z - z.mean())[0, 1])
-        if np.ptp(f) > 0:
-            corr_f.append(np.corrcoef(f, z)[0, 1])
-    if ratios:
-        r = float(np.median(ratios))
-        if r > 30.0:
-            raise UsageError(f"log {src}: the integral of vz_cmd moves {r:.0f}x as far as z: vz_cmd looks like mm/s "
-                             "(or z like km); the schema has vz_cmd in m/s and z in m")
-        if np.median(corr_v) < -0.5:
-            raise UsageError(f"log {src}: vz_cmd has the sign opposite to z's motion (correlation "
-                             f"{np.median(corr_v):+.2f}); the schema's vz_cmd is positive when the tool presses (z increasing): "
-                             "flip its sign (softforce convert --direction)")
-    if corr_f and np.median(corr_f) < -0.5:
-        raise UsageError(f"log {src}: fz falls as the tool presses (correlation with z {np.median(corr_f):+.2f}); the "
-                         "schema's force is compressive-positive: flip its sign (softforce convert --force-sign)")
 
 
 def _time_unit(path: Path, rate_hz: float | None) -> str | None:
@@ -507,7 +449,7 @@ def _time_unit(path: Path, rate_hz: float | None) -> str | None:
 
 
 def read_log_checked(path, sample_rate_hz: float | None = None) -> Log:
-    """`softforce.logs.read_log` and `check_units`, with the time unit and unconverted recordings named.
+    """`softforce.logs.read_log` (which checks units and signs), with the time unit and unconverted recordings named.
 
     Args:
       path: the log CSV.
@@ -515,7 +457,7 @@ def read_log_checked(path, sample_rate_hz: float | None = None) -> Log:
 
     Raises:
       UsageError: the `read_log` errors, a time column in ms, us or ns (named), a ur-rtde or ROS
-        recording (convert it first), or a unit or sign `check_units` finds.
+        recording (convert it first), or a unit or sign `softforce.logs.check_conventions` finds.
     """
     path = Path(path)
     try:
@@ -538,5 +480,4 @@ def read_log_checked(path, sample_rate_hz: float | None = None) -> Log:
             raise UsageError(f"log {path}: column t looks like {unit} (its steps fit {rate or CONTROL_RATE_HZ:g} Hz in "
                              f"{unit}); the schema's t is in seconds: convert it") from None
         raise e from None
-    check_units(log)
     return log

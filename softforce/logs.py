@@ -66,6 +66,7 @@ __all__ = [
     "Log",
     "LogConventions",
     "apply_conventions",
+    "REMEDIES",
     "check_conventions", "check_magnitudes",
     "read_log",
     "sidecar_path",
@@ -443,11 +444,20 @@ def _floor_side(f, z) -> int:
     return 0
 
 
-def check_conventions(log: Log, conventions: LogConventions = None) -> None:
+REMEDIES = ("declare", "convert")
+"""What `check_conventions`'s messages tell the user to do: ``declare`` the log's convention (`LogConventions`:
+an option, or a key of the log's sidecar), or ``convert`` the recording again with other `softforce convert`
+options (`softforce.logformats.ConvertOptions`)."""
+
+
+def check_conventions(log: Log, conventions: LogConventions = None, *, remedy: str = "declare") -> None:
     """Refuse a log whose units or signs do not look like the schema's, naming the likely cause.
 
+    The one check of a log's units and signs: `read_log` runs it on every log it reads, `softforce convert`
+    on every recording it converts (``remedy="convert"``) and `softforce calibrate` on the log it fits.
     Checked where `conventions` leaves them ``auto``/0, on the trials that move:
 
+    * magnitudes (`check_magnitudes`): a force in kN, a z 1000x too small;
     * length: ``|z|`` beyond `MAX_TOOL_TRAVEL_M` (z in mm, or not zeroed at trial start),
       ``|vz_cmd|`` beyond `MAX_COMMAND_MPS` (mm/s), and where the command's integral follows z
       (correlation > 0.5), their travels 30x or more apart (one of the two in mm);
@@ -455,12 +465,20 @@ def check_conventions(log: Log, conventions: LogConventions = None) -> None:
       falls, the command tells z's direction, and a force that sits flat at its minimum while z
       moves on (contact loss of a compressive-positive force) or at its maximum (a force
       positive in tension) tells which of the two is reversed; the message names both otherwise.
+      The command must move with z (the correlation of its integral with z > -0.5), whatever is
+      declared: no convention reverses it alone.
 
     A log without motion, or without a recorded command, passes what it cannot show.
 
+    Args:
+      log: the `Log`, in the schema's units and signs once `conventions` are applied (`apply_conventions`).
+      conventions: what the user declared (`LogConventions`; default: nothing, everything checked).
+      remedy: one of `REMEDIES`: what the messages say to do.
+
     Raises:
       UsageError: one line naming the log, the column, what was found, the likely cause and
-        the `LogConventions` value (option and sidecar key) that declares it.
+        the remedy: the `LogConventions` value (option and sidecar key) that declares it, or the
+        `softforce convert` option.
 
     Examples:
       >>> t = np.arange(400) / 125.0
@@ -470,8 +488,16 @@ def check_conventions(log: Log, conventions: LogConventions = None) -> None:
       Traceback (most recent call last):
       ...
       softforce.errors.UsageError: log run.csv: column z reaches 3 ..., beyond the 0.05 m a tool moves in a sponge: z (and vz_cmd) look like millimetres; ...
+      >>> z = 0.003 * np.sin(2 * np.pi * 0.2 * t)
+      >>> check_conventions(Log(t=t, z=z, fz=3e3 * z, vz_cmd=-np.gradient(z, t), trial=np.zeros(400, int), source="run.csv"))
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: log run.csv: vz_cmd has the sign opposite to z's motion (correlation of its integral with z -1.00), but the schema's vz_cmd is positive when the tool presses (z increasing): negate column vz_cmd in the log
     """
+    if remedy not in REMEDIES:
+        raise UsageError(f"remedy must be one of {', '.join(REMEDIES)} (got {remedy!r})")
     conventions = conventions or LogConventions()
+    converting = remedy == "convert"
     check_magnitudes(log, declared_units=conventions.units if conventions.length_unit is not None else None)
     src = f"log {log.source}"
     trials = list(_moving_trials(log))
@@ -498,9 +524,11 @@ def check_conventions(log: Log, conventions: LogConventions = None) -> None:
                     f"subtract it (or declare {_option('units', 'm')} to use z as it is)")
             if r < 1 / 30.0:
                 raise UsageError(z_mm)
+            fix = ("the recording's positions are not in metres (ur-rtde and ROS record metres): convert them to m"
+                   if converting else f"declare {_option('units', 'mm')}, or convert the log to m and m/s")
             raise UsageError(
                 f"{src}: column z reaches {zmax:.4g} (m?), beyond the {MAX_TOOL_TRAVEL_M:g} m a tool moves in a sponge: "
-                f"z (and vz_cmd) look like millimetres; declare {_option('units', 'mm')}, or convert the log to m and m/s")
+                f"z (and vz_cmd) look like millimetres; {fix}")
         if vmax > MAX_COMMAND_MPS:
             raise UsageError(v_mm if r > 30.0 else
                              f"{src}: column vz_cmd reaches {vmax:.4g} (m/s?), beyond {MAX_COMMAND_MPS:g} m/s: vz_cmd looks "
@@ -509,21 +537,30 @@ def check_conventions(log: Log, conventions: LogConventions = None) -> None:
             raise UsageError(v_mm)
         if r < 1 / 30.0:
             raise UsageError(z_mm)
-    if conventions.force_sign != 0 and conventions.z_sign != 0:
-        return
     c_fz = [_corr(f, z) for z, _, f in trials if np.ptp(f) > 0]
-    if not c_fz or np.median(c_fz) >= -0.5:
-        return
-    c_fz = float(np.median(c_fz))
+    c_fz = float(np.median(c_fz)) if c_fz else 1.0
     with_v = [(z, np.cumsum(v) * dt, f) for z, v, f in trials if np.ptp(v) > 0]
     c_zv = float(np.median([_corr(iv, z) for z, iv, _ in with_v])) if with_v else 0.0
+    if c_zv < -0.5 and c_fz >= -0.5:
+        fix = ("the --velocity column is not the command along the press axis, or has its own sign (--direction "
+               "turns z and vz_cmd together)" if converting else "negate column vz_cmd in the log")
+        raise UsageError(f"{src}: vz_cmd has the sign opposite to z's motion (correlation of its integral with z "
+                         f"{c_zv:+.2f}), but the schema's vz_cmd is positive when the tool presses (z increasing): {fix}")
+    if (conventions.force_sign != 0 and conventions.z_sign != 0) or c_fz >= -0.5:
+        return
     floor = int(np.sign(sum(_floor_side(f, z) for z, _, f in trials)))
     found = f"{src}: the force falls as z rises (correlation of fz with z {c_fz:+.2f}), but the schema's fz is compressive-positive and its z positive into the sponge"
-    z_hint = f"z is positive out of the sponge, as a robot's base-frame z pointing up (pressing makes z decrease): declare {_option('z_sign', -1)}"
-    f_hint = f"the force is positive in tension: declare {_option('force_sign', -1)}"
+    if converting:
+        z_hint = "the press axis points the other way: convert again with the other --direction"
+        f_hint = "the force is positive in tension along the press: convert again with the other --force-sign"
+    else:
+        z_hint = f"z is positive out of the sponge, as a robot's base-frame z pointing up (pressing makes z decrease): declare {_option('z_sign', -1)}"
+        f_hint = f"the force is positive in tension: declare {_option('force_sign', -1)}"
     if c_zv < -0.5:
-        raise UsageError(f"{found}; z also moves against the integral of vz_cmd (correlation {c_zv:+.2f}): z alone is reversed "
-                         f"(a base-frame z pointing up beside a command along the tool): negate column z in the log")
+        fix = ("the --velocity column has a sign of its own, and the press axis points the other way (--direction)"
+               if converting else "z alone is reversed (a base-frame z pointing up beside a command along the tool): "
+               "negate column z in the log")
+        raise UsageError(f"{found}; z also moves against the integral of vz_cmd (correlation {c_zv:+.2f}): {fix}")
     if conventions.z_sign != 0:  # the axis is declared: the force is reversed
         raise UsageError(f"{found}: {f_hint}")
     if conventions.force_sign != 0:  # the force is declared: the axis is reversed

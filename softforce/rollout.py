@@ -31,6 +31,7 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 
@@ -417,8 +418,22 @@ def rollout_batch(
     refs = [r for r in (force_ref, position_ref) if r is not None]
     n_steps = _n_steps(refs, n_steps)
     xs, xs_ax = _batched_xs((force_ref, position_ref), n_steps, batch)
-    return _loop(plant, plant_params, controller, ctrl_params, keys, xs, safety, plant_state, ctrl_state,
-                 (in_axes[0], in_axes[1], xs_ax))
+    with _batch_sizes(batch):
+        return _loop(plant, plant_params, controller, ctrl_params, keys, xs, safety, plant_state, ctrl_state,
+                     (in_axes[0], in_axes[1], xs_ax))
+
+
+@contextlib.contextmanager
+def _batch_sizes(batch: int):
+    """JAX's vmap error on batched arguments of another size than the keys', as a `UsageError` naming the fix."""
+    try:
+        yield
+    except ValueError as e:
+        if "inconsistent sizes" not in str(e):
+            raise
+        raise UsageError(f"the batch has {batch} environments (keys has shape ({batch},)), but a batched argument has "
+                         f"another size: give every leaf that in_axes batches a leading axis of {batch}, or share it "
+                         f"(in_axes None). JAX: {' '.join(str(e).split())}") from None
 
 
 def _trials(plant, plant_params, controller, ctrl_params, key, force_refs, position_refs, safety, in_axes, rest_steps=0):
@@ -546,8 +561,9 @@ def rollout_trials_batch(
     Returns:
       `RolloutResult` with traces (B, n_trials, T), status and stop_step (B, n_trials), states (B, ...).
     """
-    return _trials(plant, plant_params, controller, ctrl_params, keys, force_refs, position_refs, safety, tuple(in_axes),
-                   _rest_steps(rest_s))
+    with _batch_sizes(int(jnp.shape(keys)[0])):
+        return _trials(plant, plant_params, controller, ctrl_params, keys, force_refs, position_refs, safety,
+                       tuple(in_axes), _rest_steps(rest_s))
 
 
 def _rest_steps(rest_s: float) -> int:

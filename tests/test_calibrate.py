@@ -26,8 +26,8 @@ from softforce.jobs.calibrate_fit import fit_cell, levenberg_marquardt
 from softforce.jobs.calibrate_sensor import force_resolution, position_spikes, quantized_noise_std
 from softforce.jobs.calibrate_sim import params_of, replay, replay_plant, theta_names, theta_of
 from softforce.jobs.collect import CollectConfig, collect, write_collected
-from softforce.logformats import check_units, read_log_checked
-from softforce.logs import Log
+from softforce.logformats import read_log_checked
+from softforce.logs import Log, check_conventions
 from softforce.plants import AxisPlant
 from softforce.rollout import rollout_trials
 from softforce.sensors import SensorParams
@@ -155,12 +155,17 @@ def test_wrong_units_and_signs_are_named(tmp_path):
     z = 0.003 * np.sin(2 * np.pi * 0.3 * t)
     v = np.gradient(z, t)
     f = 3000.0 * z
-    check_units(_log(z, f, v))  # a good log passes
+    check_conventions(_log(z, f, v))  # a good log passes
     cases = [(_log(1e3 * z, f, v), "z looks like millimetres"), (_log(z, f, 1e3 * v), "vz_cmd looks like mm/s"),
              (_log(z, f, -v), "opposite to z's motion"), (_log(z, -f, v), "compressive-positive")]
     for log, text in cases:
         with pytest.raises(UsageError, match=text):
-            check_units(log)
+            check_conventions(log)
+    for log, text in ((_log(z, f, -v), "the --velocity column"), (_log(z, -f, v), "the other --(direction|force-sign)")):
+        with pytest.raises(UsageError, match=text):  # what convert's messages say to do
+            check_conventions(log, remedy="convert")
+    with pytest.raises(UsageError, match="remedy must be one of declare, convert"):
+        check_conventions(_log(z, f, v), remedy="fix")
     path = tmp_path / "ms.csv"
     Log(t=1e3 * t, z=z, fz=f, vz_cmd=v, trial=np.zeros(1000, np.int64), sample_rate_hz=0.125).write(path)
     path.with_name("ms.csv.json").unlink()

@@ -433,7 +433,7 @@ BAD_VALUES = [
     ("train", ["--hidden", "8,x"], r"TrainConfig.hidden must be a list of integers, comma-separated \(got '8,x'\)"),
     ("reproduce", ["--eval-seeds", "0"], r"ReproduceConfig.eval_seeds must be in \[2, 4096\]"),
     ("sweep", ["--kp", "-1e-3,1e-3"], r"SweepConfig.kp must be in \(0.0, 1.0\]"),
-    ("sweep", ["--kp", "1e-3:x:4"], "--kp must be a comma-separated list of numbers or lo:hi:n"),
+    ("sweep", ["--kp", "1e-3:x:4"], r"--kp must be a comma-separated list of numbers \(m/s per N\) or lo:hi:n"),
     ("tune", ["--init-kp", "-1e-3"], r"TuneConfig.init_kp must be in \(0.0, 1.0\]"),
     ("tune", ["--stiffness-range", "0.5"], r"TuneConfig.stiffness_range must be 2 comma-separated values"),
     ("identify", ["--holdout", "0.95"], r"IdentifyConfig.holdout_fraction must be in \[0.0, 0.9\]"),

@@ -236,6 +236,15 @@ def test_a_log_in_mm_is_refused_and_read_with_units_mm(tmp_path):
         read_log(slow)
 
 
+def test_a_reversed_command_is_refused_whatever_is_declared(tmp_path):
+    """read_log let a log whose vz_cmd alone has the other sign through (only convert's checker saw it)."""
+    si = read_log(_si_log(tmp_path))
+    rev = _write(tmp_path / "rev_v.csv", si, vz_cmd=-si.vz_cmd)
+    for conv in (LogConventions(), LogConventions(force_sign=1, z_sign=1)):
+        with pytest.raises(UsageError, match=r"vz_cmd has the sign opposite to z's motion .*: negate column vz_cmd"):
+            read_log(rev, conventions=conv)
+
+
 def test_a_force_in_kn_and_metres_declared_as_millimetres_are_refused(tmp_path, capsys):
     """The data allow both: a tool that travels mm without a tenth of a newton, and newtons over micrometres."""
     si = read_log(_si_log(tmp_path))

@@ -171,7 +171,9 @@ def test_cli_bad_input(tmp_path, capsys):
     cases = [
         (["--controllers", "P,LQR"], "unknown controller 'LQR'; allowed: P, PI"),
         (["--stiffness", "0,1"], "stiffness scale) must be in (0.0, 100.0]"),
-        (["--recovery", "0:3:5"], "recovery_scales (recovery-time scale) must be in (0.0, 100.0]"),
+        (["--recovery", "0:3:5"], "--recovery must be a comma-separated list of numbers (x nominal) or lo:hi:n (n log-spaced "
+                                  "values with 1 among them, 0 < lo <= hi, n >= 1); got '0:3:5'"),
+        (["--recovery", "0,3"], "recovery_scales (recovery-time scale) must be in (0.0, 100.0]"),
         (["--latency=-1,2"], "latency_steps (samples) must be in [0, 7]"),
         (["--noise=-1"], "force_noise_std_n (N) must be in [0.0, 10.0]"),
         (["--from", str(tmp_path / "nope")], "no such folder"),

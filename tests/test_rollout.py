@@ -178,3 +178,17 @@ def test_a_rollout_refuses_implausible_parameters_before_it_runs(change, message
         with pytest.raises(sf.UsageError, match=re.escape(message)):
             sf.rollout_trials(plant, pp, sf.PIController(), gains, key, force_refs=jax.tree_util.tree_map(
                 lambda a: a[None, :100], ref), **kw)
+
+
+def test_batched_gains_of_another_size_than_the_keys_are_a_usage_error():
+    """rollout_batch and rollout_trials_batch with gains for 3 environments and 4 keys: JAX's ValueError before."""
+    plant = sf.AxisPlant()
+    gains = sf.PIParams(jnp.full((3,), 5e-4), jnp.full((3,), 5e-3))
+    keys = jax.random.split(jax.random.key(0), 4)
+    ref = sf.trajectories.study_force_reference("step", "old", n_samples=20)
+    message = "the batch has 4 environments (keys has shape (4,)), but a batched argument has another size"
+    with pytest.raises(sf.UsageError, match=re.escape(message)):
+        sf.rollout_batch(plant, plant.default_params(), sf.PIController(), gains, keys, in_axes=(None, 0), force_ref=ref)
+    with pytest.raises(sf.UsageError, match=re.escape(message)):
+        sf.rollout_trials_batch(plant, plant.default_params(), sf.PIController(), gains, keys, in_axes=(None, 0),
+                                force_refs=jax.tree_util.tree_map(lambda a: a[None], ref))

@@ -102,7 +102,7 @@ def _cfg_dict(out):
 
 def test_cli_bad_values(tmp_path, capsys):
     assert cli.main(["sweep", "--out", str(tmp_path), "--kp", "1e-3:x:4"]) == 2
-    assert "--kp must be a comma-separated list of numbers or lo:hi:n" in capsys.readouterr().err
+    assert "--kp must be a comma-separated list of numbers (m/s per N) or lo:hi:n" in capsys.readouterr().err
 
 
 def test_p_random_sweep_plots(tmp_path):

@@ -61,8 +61,8 @@ from .._io import OutputLock, atomic_write_json, write_manifest
 from ..cells import DEFAULT_CELL, Cell, load_cell
 from ..config import add_config_arguments, check_fields, from_args, to_dict
 from ..errors import UsageError, check_range
-from ..logformats import check_units, read_log_checked
-from ..logs import Log
+from ..logformats import read_log_checked
+from ..logs import Log, check_conventions
 from ..plants import MAX_LATENCY_STEPS
 from ..sensors import SensorParams
 from ..timing import CONTROL_DT_S, CONTROL_RATE_HZ
@@ -201,7 +201,7 @@ def _calibrate(log: Log, cfg: CalibrateConfig, progress: bool) -> Calibration:
                          "command; calibrate replays the commands through the cell, so the arm's response and the latency "
                          "cannot show: record the command (ur-rtde target_TCP_speed, the ROS command topic), or fit the "
                          "sponge alone from the position with softforce identify")
-    check_units(log)
+    check_conventions(log)  # a Log made in Python has not been through read_log
     tids, V, F, Z, n, valid = _pad(log)
     J = len(tids)
     n_hold = 0 if J < 2 or cfg.holdout_fraction == 0 else min(J - 1, max(1, int(round(cfg.holdout_fraction * J))))

@@ -3,7 +3,7 @@
 ``softforce convert --in REC.csv [--in TOPIC2.csv ...] --out LOG.csv`` reads the recording
 (`softforce.logformats.convert`: the format from its header unless ``--format`` says, the press
 axis, its direction, the force's sign and the command's source from the options), checks its
-units (`softforce.logformats.check_units`) and writes ``LOG.csv`` with its sidecar
+units (`softforce.logs.check_conventions`) and writes ``LOG.csv`` with its sidecar
 ``LOG.csv.json`` (the conversion's settings, and ``vz_cmd_is_measured`` where the command is the
 pose's derivative), both atomically. The log then works wherever a collected one does
 (``softforce calibrate``, ``identify``, ``train``). An existing ``LOG.csv`` is refused unless

@@ -78,7 +78,7 @@ import numpy as np
 from .. import trajectories as tr
 from .._io import OutputLock, atomic_write_json, write_manifest
 from ..cells import DEFAULT_CELL, check_cell, load_cell
-from ..config import add_config_arguments, check_fields, from_args, to_dict
+from ..config import add_config_arguments, check_fields, from_args, grid, parse_values, to_dict
 from ..errors import UsageError, check_range
 from ..plants.base import MAX_LATENCY_STEPS
 from .robustness_eval import (
@@ -130,23 +130,6 @@ DEFAULT_AC = {
 """Actor-critic hyperparameters per shape without ``--from`` (reward weights: `softforce.jobs.study.AC_STUDY`)."""
 
 
-def _both_sides_log(lo: float, hi: float, n: int) -> tuple[float, ...]:
-    """n log-spaced values from lo to hi with 1 among them (split at 1 when lo < 1 < hi)."""
-    if n <= 1:
-        return (1.0,)
-    if lo < 1.0 < hi:
-        k_lo = max(1, round((n - 1) * np.log(1 / lo) / np.log(hi / lo)))
-        k_hi = max(1, n - 1 - k_lo)
-        vals = np.concatenate([np.geomspace(lo, 1.0, k_lo + 1), np.geomspace(1.0, hi, k_hi + 1)[1:]])
-    else:
-        vals = np.geomspace(lo, hi, n)
-    return tuple(float(f"{v:.3g}") for v in vals)
-
-
-def _linear(lo: float, hi: float, n: int) -> tuple[float, ...]:
-    return tuple(float(f"{v:.6g}") for v in np.linspace(lo, hi, n))
-
-
 @dataclasses.dataclass(frozen=True)
 class RobustnessConfig:
     """What a robustness study evaluates; serialised to ``config.json`` next to its outputs.
@@ -178,8 +161,8 @@ class RobustnessConfig:
     scale: Literal["tiny", "cpu", "paper"] = "cpu"
     controllers: tuple[Literal["P", "PI", "P+FF", "PI+FF", "AC", "AC-frozen"], ...] | None = None
     references: tuple[Literal["sinusoid/old", "sinusoid/new", "step/old", "step/new"], ...] = REFERENCES
-    stiffness_scales: tuple[float, ...] = _linear(0.5, 1.5, 5)
-    recovery_scales: tuple[float, ...] = _both_sides_log(0.3, 3.0, 5)
+    stiffness_scales: tuple[float, ...] = grid(0.5, 1.5, 5, "linear")
+    recovery_scales: tuple[float, ...] = grid(0.3, 3.0, 5, "log-through-1")
     latency_steps: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6)
     force_noise_std_n: tuple[float, ...] = (0.0, 0.03, 0.1, 0.3, 1.0)
     n_seeds: int = 4
@@ -240,7 +223,7 @@ SCALES = {
                              recovery_scales=(0.3, 1.0, 3.0), latency_steps=(0, 2, 4), force_noise_std_n=(0.0, 0.03, 0.3),
                              n_seeds=1, n_joint=4, n_steps=1100, ac_train_episodes=1),
     "cpu": RobustnessConfig(),
-    "paper": RobustnessConfig(scale="paper", stiffness_scales=_linear(0.5, 1.5, 11), recovery_scales=_both_sides_log(0.3, 3.0, 11),
+    "paper": RobustnessConfig(scale="paper", stiffness_scales=grid(0.5, 1.5, 11, "linear"), recovery_scales=grid(0.3, 3.0, 11, "log-through-1"),
                               latency_steps=tuple(range(MAX_LATENCY_STEPS)), force_noise_std_n=(0.0, 0.01, 0.03, 0.1, 0.2, 0.3, 0.5, 1.0),
                               n_seeds=32, n_joint=1024, plant="mjx", chunk_size=8192),
 }
@@ -425,22 +408,6 @@ def run_robustness(out_dir, cfg: RobustnessConfig = RobustnessConfig(), *, gains
 # Command line
 
 
-def _floats(text: str, name: str, unit: str, spacing: str) -> tuple[float, ...]:
-    try:
-        if ":" in text:
-            lo, hi, n = text.split(":")
-            lo, hi, n = float(lo), float(hi), int(n)
-            if n < 1 or hi < lo:
-                raise ValueError
-            if spacing == "log":
-                return _both_sides_log(lo, hi, n) if lo > 0 else (lo,)  # lo <= 0 is refused by RobustnessConfig
-            return _linear(lo, hi, n)
-        return tuple(float(v) for v in text.split(","))  # an empty item ("1,,2", "") is refused, not dropped
-    except ValueError:
-        raise UsageError(f"--{name} must be a comma-separated list of numbers ({unit}) or lo:hi:n with lo <= hi, n >= 1 "
-                         f"(got {text!r})") from None
-
-
 def _ints(text: str, name: str) -> tuple[int, ...]:
     try:
         if ":" in text:
@@ -448,10 +415,7 @@ def _ints(text: str, name: str) -> tuple[int, ...]:
             if hi < lo:
                 raise ValueError
             return tuple(range(lo, hi + 1))
-        vals = tuple(int(v) for v in text.split(",") if v.strip())
-        if not vals:
-            raise ValueError
-        return vals
+        return tuple(int(v) for v in text.split(","))  # an empty item ("1,,2", "") is refused, as parse_values does
     except ValueError:
         raise UsageError(f"--{name} must be whole samples: a comma-separated list or lo:hi (inclusive), "
                          f"each in [0, {MAX_LATENCY_STEPS - 1}] (got {text!r})") from None
@@ -475,11 +439,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         aliases={"run_dir": ["--from"], "stiffness_scales": ["--stiffness"], "recovery_scales": ["--recovery"],
                  "latency_steps": ["--latency"], "force_noise_std_n": ["--noise"], "n_seeds": ["--seeds"],
                  "n_joint": ["--joint"], "n_steps": ["--steps"]},
-        syntax={"stiffness_scales": (lambda t: _floats(t, "stiffness", "x nominal", "linear"), "a,b,c or lo:hi:n linearly spaced"),
-                "recovery_scales": (lambda t: _floats(t, "recovery", "x nominal", "log"),
+        syntax={"stiffness_scales": (lambda t: parse_values(t, "stiffness", "linear", "x nominal"), "a,b,c or lo:hi:n linearly spaced"),
+                "recovery_scales": (lambda t: parse_values(t, "recovery", "log-through-1", "x nominal"),
                                     "a,b,c or lo:hi:n log-spaced on either side of 1"),
                 "latency_steps": (lambda t: _ints(t, "latency"), "a,b,c or lo:hi inclusive"),
-                "force_noise_std_n": (lambda t: _floats(t, "noise", "N", "linear"), "a,b,c or lo:hi:n linearly spaced")})
+                "force_noise_std_n": (lambda t: parse_values(t, "noise", "linear", "N"), "a,b,c or lo:hi:n linearly spaced")})
 
 
 CONFIG_CLASS = RobustnessConfig

@@ -60,7 +60,7 @@ import numpy as np
 from .. import trajectories as tr
 from .._io import OutputLock, atomic_write_json, write_manifest
 from ..cells import DEFAULT_CELL, check_cell, load_cell
-from ..config import add_config_arguments, check_fields, from_args, to_dict
+from ..config import add_config_arguments, check_fields, from_args, grid, parse_values, to_dict
 from ..errors import UsageError, check_range
 from ..rollout import SafetyLimits
 from ..plots import backend
@@ -81,10 +81,6 @@ __all__ = [
 
 CONTROLLERS = ("P", "PI")
 """The controllers a sweep takes (of `softforce.jobs.study.CONTROLLERS`: no model, no learning)."""
-
-
-def _log_grid(lo: float, hi: float, n: int) -> tuple[float, ...]:
-    return tuple(float(f"{v:.12g}") for v in np.exp(np.linspace(np.log(lo), np.log(hi), n)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,8 +116,8 @@ class SweepConfig:
     """
 
     controller: Literal["P", "PI"] = "PI"
-    kp: tuple[float, ...] = _log_grid(*KP_RANGE, 8)
-    ki: tuple[float, ...] = _log_grid(*KI_RANGE, 8)
+    kp: tuple[float, ...] = grid(*KP_RANGE, 8)
+    ki: tuple[float, ...] = grid(*KI_RANGE, 8)
     references: tuple[Literal["sinusoid/old", "sinusoid/new", "step/old", "step/new"], ...] = REFERENCES
     stiffness_scales: tuple[float, ...] = (1.0,)
     recovery_scales: tuple[float, ...] = (1.0,)
@@ -263,22 +259,6 @@ def run_sweep(
 # Command line
 
 
-def _values(text: str, name: str, *, integer=False) -> tuple:
-    """``"a,b,c"`` (a list) or ``"lo:hi:n"`` (n log-spaced values from lo to hi)."""
-    try:
-        if ":" in text:
-            lo, hi, n = text.split(":")
-            lo, hi, n = float(lo), float(hi), int(n)
-            if lo <= 0 or hi < lo or n < 1:
-                raise ValueError
-            return _log_grid(lo, hi, n) if n > 1 else (lo,)
-        return tuple(float(v) for v in text.split(","))  # an empty item ("1,,2", "") is refused, not dropped
-    except ValueError:
-        raise UsageError(
-            f"--{name} must be a comma-separated list of numbers or lo:hi:n (n log-spaced values, 0 < lo <= hi); got {text!r}"
-        ) from None
-
-
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``softforce sweep`` options: ``--out`` and the run's switches, then one per `SweepConfig` field.
 
@@ -309,12 +289,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="number of processes (hosts) (default: auto-detected with --distributed)")
     g.add_argument("--process-id", type=int, default=None, metavar="I",
                    help="this process's index, 0 .. num-processes - 1 (default: auto-detected with --distributed)")
-    grid = "a,b,c or lo:hi:n (n log-spaced values)"
+    forms = "a,b,c or lo:hi:n (n log-spaced values)"
     add_config_arguments(p, SweepConfig, aliases={"n_random": ["--random"], "stiffness_scales": ["--stiffness"],
                                                   "recovery_scales": ["--recovery"], "n_seeds": ["--seeds"], "n_steps": ["--steps"]},
-                         syntax={"kp": (lambda t: _values(t, "kp"), grid), "ki": (lambda t: _values(t, "ki"), grid),
-                                 "stiffness_scales": (lambda t: _values(t, "stiffness"), grid),
-                                 "recovery_scales": (lambda t: _values(t, "recovery"), grid)})
+                         syntax={"kp": (lambda t: parse_values(t, "kp", unit="m/s per N"), forms),
+                                 "ki": (lambda t: parse_values(t, "ki", unit="m/s per N s"), forms),
+                                 "stiffness_scales": (lambda t: parse_values(t, "stiffness", unit="x nominal"), forms),
+                                 "recovery_scales": (lambda t: parse_values(t, "recovery", unit="x nominal"), forms)})
 
 
 CONFIG_CLASS = SweepConfig
