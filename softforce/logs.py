@@ -60,6 +60,7 @@ __all__ = [
     "DT_TOLERANCE",
     "MAX_COMMAND_MPS",
     "MAX_TOOL_TRAVEL_M",
+    "MIN_DIRECTION_TRAVEL_M",
     "MIN_TRIAL_SAMPLES",
     "OPTIONAL_COLUMNS",
     "REQUIRED_COLUMNS",
@@ -267,6 +268,9 @@ MIN_PRESS_FORCE_N = 0.05
 sponge in newtons: its force is in kN, or the tool never touched (the study's sensor resolves 0.1 N)."""
 MIN_PRESS_TRAVEL_M = 1e-3
 """The travel (m) within a trial from which a log must show its force (`MIN_PRESS_FORCE_N`)."""
+MIN_DIRECTION_TRAVEL_M = 2e-4
+"""How far (m) z must travel within a trial for the command's direction to be read against it: a trial that
+holds a force moves by the position's noise, against which a command's integral correlates by chance."""
 MAX_APPARENT_STIFFNESS_N_PER_M = 1e6
 """The stiffest a log's force against its travel may look (N/m), as a cell file's stiffnesses (`softforce.cells`):
 beyond it z is too small by 1000 (metres declared as millimetres, say)."""
@@ -539,7 +543,7 @@ def check_conventions(log: Log, conventions: LogConventions = None, *, remedy: s
             raise UsageError(z_mm)
     c_fz = [_corr(f, z) for z, _, f in trials if np.ptp(f) > 0]
     c_fz = float(np.median(c_fz)) if c_fz else 1.0
-    with_v = [(z, np.cumsum(v) * dt, f) for z, v, f in trials if np.ptp(v) > 0]
+    with_v = [(z, np.cumsum(v) * dt, f) for z, v, f in trials if np.ptp(v) > 0 and np.ptp(z) >= MIN_DIRECTION_TRAVEL_M]
     c_zv = float(np.median([_corr(iv, z) for z, iv, _ in with_v])) if with_v else 0.0
     if c_zv < -0.5 and c_fz >= -0.5:
         fix = ("the --velocity column is not the command along the press axis, or has its own sign (--direction "

@@ -20,7 +20,7 @@ from softforce.errors import UsageError
 from softforce.jobs.identify import simulated_log
 from softforce.jobs.runner import Stages, check_run_folder
 from softforce.jobs.synthetic import synthetic_log
-from softforce.logs import LogConventions, read_log, write_log
+from softforce.logs import Log, LogConventions, check_conventions, read_log, write_log
 
 # One epoch per jitted chunk: a training run of any length here builds the one chunk program (per log and learning rate).
 TRAIN = ["--hidden", "8,8", "--batch-size", "32", "--chunk-epochs", "1", "--no-progress", "--no-plots", "--keep-worse"]
@@ -243,6 +243,12 @@ def test_a_reversed_command_is_refused_whatever_is_declared(tmp_path):
     for conv in (LogConventions(), LogConventions(force_sign=1, z_sign=1)):
         with pytest.raises(UsageError, match=r"vz_cmd has the sign opposite to z's motion .*: negate column vz_cmd"):
             read_log(rev, conventions=conv)
+    # A trial that holds a force moves by the position's noise: its command is not read against it.
+    t = np.arange(2000) / 125.0
+    z = 2e-5 * np.sin(2 * np.pi * 1.3 * t)
+    hold = Log(t=t, z=z, fz=5.0 + 0.1 * np.sin(2 * np.pi * 0.7 * t), vz_cmd=-np.gradient(z, t), trial=np.zeros(2000, int),
+               source="hold.csv")
+    check_conventions(hold)
 
 
 def test_a_force_in_kn_and_metres_declared_as_millimetres_are_refused(tmp_path, capsys):
