@@ -171,6 +171,19 @@ def test_a_failed_actor_critic_is_never_reproduced():
     assert f["ac_least_degraded"]["verdict"] == "inconclusive"
 
 
+def test_failed_fixed_gain_trials_make_no_finding_reproduced():
+    """A failed trial's MSE is that of a frozen trace: with every fixed-gain trial diverged, `fixed_degrade_new`
+    said 'reproduced' (the audit's cell with a 0.1 kg undamped arm); no finding may compare them."""
+    mse = {"P": {"old": 0.015 * SEEDS, "new": 0.08 * SEEDS}, "P+FF": {"old": 0.005 * SEEDS, "new": 0.1 * SEEDS},
+           "PI": {"old": 0.0026 * SEEDS, "new": 0.2 * SEEDS}, "PI+FF": {"old": 0.0026 * SEEDS, "new": 0.1 * SEEDS},
+           "AC": {"old": 0.001 * SEEDS, "new": 0.001 * SEEDS}}
+    trans = {c: 11 * SEEDS for c in ("P", "PI", "P+FF", "PI+FF")} | {"AC": 2 * SEEDS}
+    f = F.findings(_results(mse, trans, failed={c: 5 for c in ("P", "PI", "P+FF", "PI+FF")}))
+    assert {k: v["verdict"] for k, v in f.items()} == {k: "inconclusive" for k in F.FINDINGS}, f
+    assert "failed trials on the sinusoids" in f["fixed_degrade_new"]["detail"]
+    assert "no best one to compare with" in f["ac_best_sinusoid"]["detail"]
+
+
 def test_another_cell_reuses_the_evaluation_programs_and_gets_its_own_answer(protocol_run):
     """The evaluation's programs take the cell's plant parameters as an argument: a run on another cell
     compiles nothing new, and its numbers are that cell's (a rollout with them baked in agrees: `protocol_run`'s

@@ -111,24 +111,34 @@ def findings(r: dict) -> dict:
     else:
         out["ff_no_faster_step"] = _entry("reproduced", "the feedforward does not shorten the transitions beyond the noise: " + "; ".join(parts))
 
+    fixed_failed = {w: f for w in ("old", "new") if (f := _failed(r, "sinusoid", w, FIXED_GAIN))}
     worse, parts = [], []
     for c in FIXED_GAIN:
         p = p_less(mse(so, c), mse(sn, c))
         parts.append(f"{c} x{np.mean(mse(sn, c)) / max(np.mean(mse(so, c)), 1e-12):.2g} (p={p:.2g})")
         worse.append(p < ALPHA)
-    verdict = "reproduced" if all(worse) else ("not reproduced" if not any(worse) else "inconclusive")
-    out["fixed_degrade_new"] = _entry(verdict, "new/old sinusoid MSE: " + ", ".join(parts))
+    if fixed_failed:  # a failed trial's MSE is that of a frozen or stopped trace: no comparison
+        out["fixed_degrade_new"] = _entry("inconclusive", f"failed trials on the sinusoids: {fixed_failed}")
+    else:
+        verdict = "reproduced" if all(worse) else ("not reproduced" if not any(worse) else "inconclusive")
+        out["fixed_degrade_new"] = _entry(verdict, "new/old sinusoid MSE: " + ", ".join(parts))
 
     best = min(FIXED_GAIN, key=lambda c: so[c]["mse"])
     ac_failed = {w: r["sinusoid"][w]["AC"]["failed_trials"] for w in ("old", "new") if r["sinusoid"][w]["AC"]["failed_trials"]}
-    if ac_failed:
-        out["ac_best_sinusoid"] = _entry("not reproduced", f"the actor-critic failed (protective stops) on {ac_failed} seeds; best fixed: {best}")
+    if "old" in fixed_failed:
+        out["ac_best_sinusoid"] = _entry("inconclusive", f"the fixed-gain controllers failed on the old sinusoid "
+                                                         f"({fixed_failed['old']}): there is no best one to compare with")
+    elif ac_failed:
+        out["ac_best_sinusoid"] = _entry("not reproduced", f"the actor-critic failed (a protective stop or a flagged "
+                                                           f"simulation) on {ac_failed} seeds; best fixed: {best}")
     else:
         v, d, p = _lower("AC", mse(so, "AC"), best, mse(so, best), "old-sinusoid MSE (N^2) against the best fixed-gain controller")
         out["ac_best_sinusoid"] = _entry(v, d, p_value=p)
 
     ratio = so["AC"]["mse"] / max(so[best]["mse"], 1e-12)
-    if ac_failed or ratio > COMPETITIVE_RATIO:
+    if fixed_failed:
+        out["ac_least_degraded"] = _entry("inconclusive", f"failed fixed-gain trials on the sinusoids: {fixed_failed}")
+    elif ac_failed or ratio > COMPETITIVE_RATIO:
         why = f"failed on {ac_failed} seeds" if ac_failed else f"its old-sinusoid MSE is {ratio:.3g}x the best fixed-gain controller's ({best})"
         out["ac_least_degraded"] = _entry("inconclusive", f"the actor-critic is not competitive ({why}, more than {COMPETITIVE_RATIO:g}x): "
                                                           "how little it degrades says nothing")
@@ -140,7 +150,9 @@ def findings(r: dict) -> dict:
         out["ac_least_degraded"] = _entry("reproduced" if all(lower) else ("not reproduced" if any(higher) else "inconclusive"), detail)
 
     fastest = min(FIXED_GAIN, key=lambda c: st[c]["transition_mean"])
-    if st["AC"]["failed_trials"]:
+    if failed:  # the fixed gains' failures on the old step (above)
+        out["ac_fastest_step"] = _entry("inconclusive", f"failed fixed-gain trials on the old step: {failed}")
+    elif st["AC"]["failed_trials"]:
         out["ac_fastest_step"] = _entry("not reproduced", f"the actor-critic failed on {st['AC']['failed_trials']} seeds of the old step")
     else:
         v, d, p = _lower("AC", trans(st, "AC"), fastest, trans(st, fastest), "old-step mean transition (samples) against the fastest fixed-gain controller")
