@@ -752,6 +752,7 @@ def read_log(
     if not text.strip():
         raise UsageError(f"log {path} is empty; expected a CSV with header t,z,fz,vz_cmd[,trial,contact_lost]")
     meta = _read_sidecar(path, err)
+    _check_simulation_status(path, meta)
     conv = (conventions or LogConventions()).merged(meta, sidecar_path(path))
     rate, rate_source = _declared_rate(path, meta, sample_rate_hz)
 
@@ -826,6 +827,29 @@ def read_log(
     log = apply_conventions(log, conv)
     check_conventions(log, conv)
     return log
+
+
+def _check_simulation_status(path: Path, meta: dict) -> None:
+    """Refuse a simulated log (``softforce collect``'s sidecar ``status``, one per trial) with failed trials.
+
+    A trial whose simulation was flagged (non-finite, diverged, a protective stop) holds a frozen or
+    stopped trace, not a sponge's response: a model trained on it, or a cell fitted to it, would be
+    fitted to the failure.
+    """
+    status = meta.get("status")
+    if not isinstance(status, list):
+        return
+    bad = [(i, int(s)) for i, s in enumerate(status) if isinstance(s, (int, float)) and not isinstance(s, bool) and int(s)]
+    if not bad:
+        return
+    from .plants.base import describe_status
+
+    i, s = bad[0]
+    more = f", and {len(bad) - 1} more" if len(bad) > 1 else ""
+    raise UsageError(f"log {path}: its sidecar marks {len(bad)} of {len(status)} trials as failed in the simulation (trial {i}: "
+                     f"{describe_status(s)}{more}): their samples are a frozen or stopped simulation, not a sponge's "
+                     f"response; collect again with a cell the plant can simulate, or remove those trials from the log "
+                     f"and from its sidecar's status")
 
 
 def _check_time_unit(log: Log, err, rate, rate_source, tol) -> None:

@@ -608,3 +608,25 @@ def test_identify_starts_from_a_given_guess(tmp_path, capsys):
     bad.write_text(json.dumps({"stiffness_n_per_m": 1000.0}))
     rc, _, err = _run(capsys, *common, "--out", tmp_path / "c", "--init", bad)
     assert rc == 2 and "missing damping_ns_per_m; the kelvin_voigt law" in _error_line(err) and not (tmp_path / "c").exists()
+
+
+def test_a_collection_whose_trials_failed_exits_1_and_its_log_is_refused_downstream(tmp_path, capsys):
+    """A cell the plant cannot simulate (a 0.1 kg undamped arm of 1e8 N/m: diverged at sample 0) wrote a log of
+    frozen samples with exit 0, and identify fitted a 25 N/m sponge to it (the audit's finding): now collect
+    exits 1 naming the failure, and read_log, so train, identify and calibrate, refuses the log."""
+    from softforce.cells import load_cell
+
+    cell = load_cell("study").to_dict()
+    cell["name"], cell["arm"] = "unstable", {"mass_kg": 0.1, "stiffness_n_per_m": 1e8, "damping_ns_per_m": 0.0}
+    (tmp_path / "unstable.json").write_text(json.dumps(cell))
+    rc, _, err = _run(capsys, "collect", "--out", tmp_path / "col", "--cell", tmp_path / "unstable.json", "--trials", "2",
+                      "--samples", "100", "--no-progress")
+    assert rc == 1 and "2 of 2 trials failed in the simulation (trial 0: diverged" in err, err
+    log = tmp_path / "col" / "logs.csv"
+    with pytest.raises(UsageError, match=r"its sidecar marks 2 of 2 trials as failed in the simulation \(trial 0: diverged"):
+        read_log(log)
+    for argv in (["identify", "--data", log, "--out", tmp_path / "id"], ["train", "--data", log, "--out", tmp_path / "tr"],
+                 ["calibrate", "--data", log, "--out", tmp_path / "cal"]):
+        rc, _, err = _run(capsys, *argv)
+        assert rc == 2 and "trials as failed in the simulation" in _error_line(err), (argv, err)
+        assert not (tmp_path / argv[-1].name).exists()

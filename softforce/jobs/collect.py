@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import sys
 from pathlib import Path
 from typing import Literal
 
@@ -402,7 +403,8 @@ def main(args) -> int:
       args: the `argparse.Namespace` of a parser set up by `add_arguments`.
 
     Returns:
-      The exit status, 0.
+      The exit status: 0, or 1 where a trial's simulation failed (its status is in the sidecar, and
+      `softforce.logs.read_log` refuses the log).
     """
     cfg = config_from_args(args)
     out = Path(args.out)
@@ -415,4 +417,13 @@ def main(args) -> int:
     lost = logs["contact_lost"].mean()
     print(f"wrote {path} ({logs['z'].size} samples, {cfg.n_trials} trials, contact lost in {lost:.1%} of samples)")
     print(f"outputs in {out}/ (logs.csv, logs.csv.json, tracking.png, hysteresis.png, config.json, manifest.json)")
+    failed = np.flatnonzero(np.asarray(logs["status"]) != 0)
+    if failed.size:
+        from ..plants.base import describe_status
+
+        print(f"softforce collect: {failed.size} of {cfg.n_trials} trials failed in the simulation (trial {int(failed[0])}: "
+              f"{describe_status(int(logs['status'][failed[0]]))}): logs.csv keeps them to look at, and train, identify "
+              f"and calibrate refuse it; a cell the plant cannot simulate? (softforce sweep and robust flag the same)",
+              file=sys.stderr)
+        return 1
     return 0
