@@ -182,6 +182,18 @@ class Cell:
         name = data["name"]
         if not isinstance(name, str) or not name:
             raise UsageError(f"{where}: field 'name' must be a non-empty string")
+        if not isinstance(data.get("description", ""), str):
+            raise UsageError(f"{where}: field 'description' must be a string")
+        sources = data.get("sources") or {}
+        if not isinstance(sources, dict) or not all(isinstance(v, str) for v in sources.values()):
+            raise UsageError(f"{where}: field 'sources' must be an object of field -> where its value comes from (text)")
+        from .plants.base import DIVERGED_FORCE_N
+
+        preload_n = float(s["k_eq_n_per_m"]) * float(data["preload_depth_m"])
+        if preload_n >= DIVERGED_FORCE_N:
+            raise UsageError(f"{where}: the preload force sponge.k_eq_n_per_m x preload_depth_m = {preload_n:.3g} N is at or beyond "
+                             f"the {DIVERGED_FORCE_N:g} N at which a simulation counts as diverged: every rollout would fail at "
+                             f"its first sample; lower the stiffness or the preload depth")
         freeze = lambda d: tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(d.items()))  # noqa: E731
         sponge = {"k_eq_n_per_m": float(s["k_eq_n_per_m"]), "k_branch_n_per_m": [float(v) for v in s["k_branch_n_per_m"]],
                   "tau_branch_s": [float(v) for v in s["tau_branch_s"]]}
@@ -189,7 +201,7 @@ class Cell:
                    preload_depth_m=float(data["preload_depth_m"]), arm_items=freeze({k: float(v) for k, v in data["arm"].items()}),
                    latency_steps=int(data["latency_steps"]), sensor_items=freeze({k: float(v) for k, v in data["sensor"].items()}),
                    rest_between_trials_s=float(data["rest_between_trials_s"]),
-                   sources_items=freeze({str(k): str(v) for k, v in (data.get("sources") or {}).items()}))
+                   sources_items=freeze({str(k): v for k, v in sources.items()}))
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the cell as a cell file (atomically)."""

@@ -106,6 +106,10 @@ def test_named_cells_load_and_differ_where_the_study_measured():
     (lambda d: d.update(latency=2), "unknown field 'latency'"),
     (lambda d: d.update(latency_steps=2.5), "'latency_steps' must be an integer in [0, 7]"),
     (lambda d: d["sponge"].update(tau_branch_s=[1.0]), "same length"),
+    (lambda d: d.update(sources=[1, 2]), "field 'sources' must be an object of field -> where its value comes from"),  # was an AttributeError
+    (lambda d: d.update(description={"a": 1}), "field 'description' must be a string"),
+    (lambda d: (d["sponge"].update(k_eq_n_per_m=1e6), d.update(preload_depth_m=0.05)),
+     "the preload force sponge.k_eq_n_per_m x preload_depth_m = 5e+04 N is at or beyond the 10000 N"),
 ])
 def test_a_bad_cell_file_is_refused_naming_the_field(tmp_path, change, message):
     d = load_cell("study").to_dict()
