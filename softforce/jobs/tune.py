@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 from pathlib import Path
 from typing import Literal
 
@@ -59,7 +60,9 @@ from .runner import Writer, check_run_folder, file_digest
 from .study import KI_RANGE, KP_RANGE, load_feedforward, model_folder, parse_reference
 from .tune_eval import benchmark, evaluate
 from .tune_grad import (
+    GAIN_HIGH,
     TuneResult,
+    at_bounds,
     cached_program,
     controller_of,
     gains_of,
@@ -304,6 +307,10 @@ def main(args) -> int:
         print(f"tuned {cfg.controller}{'+FF' if ff else ''}: kp={g['kp_mps_per_n']:.4g} m/s/N, ki={g['ki_mps_per_ns']:.4g} m/s/Ns"
               + (f", ff_scale={g['ff_scale']:.3g}" if "ff_scale" in g else "")
               + f"; held-out cost {doc['heldout_cost']:.5g} N^2; {res.rollouts} rollouts in {res.wall_s:.1f} s")
+        for name in at_bounds(g):
+            print(f"warning: {name} = {g[name]:.4g} is the largest the controller allows ({GAIN_HIGH[name]:g}): the descent "
+                  f"was stopped there; a smaller --lr or another start (--init-kp, --init-ki) may find an inner optimum",
+                  file=sys.stderr)
         if args.benchmark:
             atomic_write_json(out / "benchmark.json", benchmark(cfg, progress=True))
     print(f"outputs in {out}/ (tuned.json, history.png, tracking.png, {'benchmark.json, ' if args.benchmark else ''}cell.json, config.json, "

@@ -42,7 +42,9 @@ from ..sensors import SensorParams
 from .study import make_controller, parse_reference
 
 __all__ = [
+    "GAIN_HIGH",
     "ROLLOUTS_PER_GRADIENT",
+    "at_bounds",
     "TuneResult",
     "initial_theta",
     "gains_of",
@@ -107,6 +109,23 @@ def initial_theta(cfg, with_ff: bool = False) -> dict:
     if with_ff and cfg.tune_ff_scale:
         theta["log_ff_scale"] = jnp.log(jnp.asarray(cfg.init_ff_scale, dtype=float))
     return theta
+
+
+GAIN_HIGH = {"kp_mps_per_n": 1.0, "ki_mps_per_ns": 10.0, "ff_scale": 10.0}
+"""The largest gains `tune` returns: the controllers' allowed ranges (`softforce.control`: kp in m/s per N, ki in
+m/s per N s, the feedforward's weight dimensionless). Each Adam step is projected onto them."""
+_THETA_HIGH = {"log_kp": float(np.log(GAIN_HIGH["kp_mps_per_n"])), "log_ki": float(np.log(GAIN_HIGH["ki_mps_per_ns"])),
+               "log_ff_scale": float(np.log(GAIN_HIGH["ff_scale"]))}
+
+
+def at_bounds(gains: dict) -> list[str]:
+    """The names of `gains` that sit on their upper bound (`GAIN_HIGH`), where the projection stopped them.
+
+    Examples:
+      >>> at_bounds({"kp_mps_per_n": 1.0, "ki_mps_per_ns": 0.5})
+      ['kp_mps_per_n']
+    """
+    return [k for k, v in gains.items() if k in GAIN_HIGH and float(v) >= GAIN_HIGH[k] * (1 - 1e-6)]
 
 
 def _gains_of_exp(exp_theta: dict, cfg, ff=None) -> dict:
@@ -330,7 +349,8 @@ def _optimizer_programs():
     """`tune`'s host side as two jitted programs that serve every `TuneConfig` and batch shape: ``init(theta, hp)``
     and ``step(theta, state, costs, grads, hp) -> (theta, state, mean cost, gradient norm, exp(theta) before the step)``.
 
-    The optimiser is ``clip_by_global_norm`` then ``adam`` (optax) with their settings as traced hyperparameters
+    The optimiser is ``clip_by_global_norm`` then ``adam`` (optax) with their settings as traced hyperparameters,
+    each step projected onto the controllers' allowed gains (`GAIN_HIGH`),
     (`optax.inject_hyperparams`), the learning rate decaying by cosine (`softforce.optim.cosine_decay`)
     from ``learning_rate`` to ``final_lr_fraction`` of it over ``iterations`` steps. A non-finite gradient is
     replaced by zeros (the step is skipped, the moments decay). Another learning rate, decay or seed compiles
@@ -350,7 +370,8 @@ def _optimizer_programs():
         grad = jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(gnorm), g, jnp.zeros_like(g)), grad)
         lr = cosine_decay(hp["learning_rate"], state.count, hp["iterations"], hp["final_lr_fraction"])
         updates, state = opt.update(grad, with_hyperparams(state, learning_rate=lr), theta)
-        return optax.apply_updates(theta, updates), state, jnp.mean(costs), gnorm, jax.tree_util.tree_map(jnp.exp, theta)
+        new = {k: jnp.minimum(v, _THETA_HIGH[k]) for k, v in optax.apply_updates(theta, updates).items()}  # GAIN_HIGH
+        return new, state, jnp.mean(costs), gnorm, jax.tree_util.tree_map(jnp.exp, theta)
 
     return jax.jit(init), jax.jit(step)
 
