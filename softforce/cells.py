@@ -53,6 +53,11 @@ FIELDS = {
     "rest_between_trials_s": (0.0, 3600.0, False),
 }
 """Every numeric field of a cell file, dotted, with its allowed range (low, high, integer)."""
+MAX_AXIS_STEP = 1.0
+"""The largest ``h sqrt(k / m)`` a cell may give the axis plant (dimensionless: its 2 ms substep ``h`` times the
+undamped frequency of the arm's mass ``m`` on its servo and the sponge, ``k`` their stiffnesses summed). Its
+semi-implicit Euler is unstable from 2, and already inaccurate below: an undamped 0.1 kg arm at 1.47 gave 3.7 times the
+force MSE of the same cell at 64 substeps (docs/results/axis_step_limit_s16.txt); the study cell is at 0.15."""
 _UNITS = {"n_per_m": "N/m", "_s": "s", "_m": "m", "_kg": "kg", "ns_per_m": "N s/m", "_n": "N"}
 _TOP = ("name", "description", "sponge", "preload_depth_m", "arm", "latency_steps", "sensor", "rest_between_trials_s", "sources")
 _OPTIONAL = ("description", "sources")
@@ -187,13 +192,23 @@ class Cell:
         sources = data.get("sources") or {}
         if not isinstance(sources, dict) or not all(isinstance(v, str) for v in sources.values()):
             raise UsageError(f"{where}: field 'sources' must be an object of field -> where its value comes from (text)")
-        from .plants.base import DIVERGED_FORCE_N
+        from .plants.base import DIVERGED_FORCE_N, Plant
 
         preload_n = float(s["k_eq_n_per_m"]) * float(data["preload_depth_m"])
         if preload_n >= DIVERGED_FORCE_N:
             raise UsageError(f"{where}: the preload force sponge.k_eq_n_per_m x preload_depth_m = {preload_n:.3g} N is at or beyond "
                              f"the {DIVERGED_FORCE_N:g} N at which a simulation counts as diverged: every rollout would fail at "
                              f"its first sample; lower the stiffness or the preload depth")
+        arm = data["arm"]
+        k_total = float(arm["stiffness_n_per_m"]) + float(s["k_eq_n_per_m"]) + sum(map(float, s["k_branch_n_per_m"]))
+        h_s = Plant.dt_s / Plant.n_substeps
+        step = h_s * math.sqrt(k_total / float(arm["mass_kg"]))
+        if step > MAX_AXIS_STEP:
+            raise UsageError(f"{where}: the axis plant cannot integrate this arm: its {h_s * 1e3:g} ms substep times "
+                             f"sqrt((arm.stiffness_n_per_m + the sponge's stiffnesses) / arm.mass_kg) = "
+                             f"sqrt({k_total:.4g} / {float(arm['mass_kg']):.4g}) is {step:.3g}, above {MAX_AXIS_STEP:g} (the study "
+                             f"cell's is 0.15; at 2 the integration is unstable, and a chattering tool reads as protective stops): "
+                             f"a heavier or softer arm, or a softer sponge")
         freeze = lambda d: tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(d.items()))  # noqa: E731
         sponge = {"k_eq_n_per_m": float(s["k_eq_n_per_m"]), "k_branch_n_per_m": [float(v) for v in s["k_branch_n_per_m"]],
                   "tau_branch_s": [float(v) for v in s["tau_branch_s"]]}

@@ -110,6 +110,9 @@ def test_named_cells_load_and_differ_where_the_study_measured():
     (lambda d: d.update(description={"a": 1}), "field 'description' must be a string"),
     (lambda d: (d["sponge"].update(k_eq_n_per_m=1e6), d.update(preload_depth_m=0.05)),
      "the preload force sponge.k_eq_n_per_m x preload_depth_m = 5e+04 N is at or beyond the 10000 N"),
+    (lambda d: d["arm"].update(mass_kg=0.1, damping_ns_per_m=0.0),  # chattered, read as protective stops (the audit)
+     "the axis plant cannot integrate this arm: its 2 ms substep times sqrt((arm.stiffness_n_per_m + the sponge's "
+     "stiffnesses) / arm.mass_kg) = sqrt(3.77e+04 / 0.1) is 1.23, above 1"),
 ])
 def test_a_bad_cell_file_is_refused_naming_the_field(tmp_path, change, message):
     d = load_cell("study").to_dict()
