@@ -610,11 +610,14 @@ def test_identify_starts_from_a_given_guess(tmp_path, capsys):
     assert rc == 2 and "missing damping_ns_per_m; the kelvin_voigt law" in _error_line(err) and not (tmp_path / "c").exists()
 
 
-def test_a_collection_whose_trials_failed_exits_1_and_its_log_is_refused_downstream(tmp_path, capsys):
+def test_a_collection_whose_trials_failed_exits_1_and_its_log_is_refused_downstream(tmp_path, capsys, monkeypatch):
     """A cell the plant cannot simulate (a 0.1 kg undamped arm of 1e8 N/m: diverged at sample 0) wrote a log of
     frozen samples with exit 0, and identify fitted a 25 N/m sponge to it (the audit's finding): now collect
-    exits 1 naming the failure, and read_log, so train, identify and calibrate, refuses the log."""
+    exits 1 naming the failure, and read_log, so train, identify and calibrate, refuses the log. (Such a cell is
+    refused when it loads now, `softforce.cells.MAX_AXIS_STEP`: lifted here to reach the simulation.)"""
     from softforce.cells import load_cell
+
+    monkeypatch.setattr("softforce.cells.MAX_AXIS_STEP", float("inf"))
 
     cell = load_cell("study").to_dict()
     cell["name"], cell["arm"] = "unstable", {"mass_kg": 0.1, "stiffness_n_per_m": 1e8, "damping_ns_per_m": 0.0}
