@@ -633,3 +633,17 @@ def test_a_collection_whose_trials_failed_exits_1_and_its_log_is_refused_downstr
         rc, _, err = _run(capsys, *argv)
         assert rc == 2 and "trials as failed in the simulation" in _error_line(err), (argv, err)
         assert not (tmp_path / argv[-1].name).exists()
+
+
+def test_reproduce_stops_after_a_collection_whose_trials_failed(tmp_path, capsys, monkeypatch):
+    """reproduce went on to train on the frozen samples; now it stops at collect, which stays unfinished."""
+    from softforce.cells import load_cell
+
+    monkeypatch.setattr("softforce.cells.MAX_AXIS_STEP", float("inf"))  # such a cell is refused when it loads
+    cell = load_cell("study").to_dict()
+    cell["name"], cell["arm"] = "unstable", {"mass_kg": 0.1, "stiffness_n_per_m": 1e8, "damping_ns_per_m": 0.0}
+    (tmp_path / "unstable.json").write_text(json.dumps(cell))
+    rc, _, err = _run(capsys, "reproduce", "--out", tmp_path / "run", "--scale", "tiny", "--cell", tmp_path / "unstable.json",
+                      "--no-progress")
+    assert rc == 1 and "collect: 5 of 5 trials failed in the simulation of cell unstable (trial 0: diverged" in err, err
+    assert not (tmp_path / "run" / "stages" / "collect.json").exists() and not (tmp_path / "run" / "train").exists()

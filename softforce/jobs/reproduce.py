@@ -44,7 +44,7 @@ from .._io import (
 )
 from ..cells import DEFAULT_CELL, load_cell
 from ..config import add_config_arguments, check_fields, from_args, to_dict
-from ..errors import UsageError, check_range
+from ..errors import SoftforceError, UsageError, check_range
 from ..jit import CompileAhead, compile_together
 from ..plants import make_plant
 from ..timing import CONTROL_RATE_HZ
@@ -240,6 +240,13 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
                 ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant, cell=cfg.cell)
                 logs = collect(ccfg, progress=progress)
                 path = write_collected(out / "data", logs, ccfg)
+                failed = np.flatnonzero(np.asarray(logs["status"]) != 0)
+                if failed.size:  # the stage is not finished: no model is trained on a failed simulation
+                    from ..plants.base import describe_status
+
+                    raise SoftforceError(f"collect: {failed.size} of {ccfg.n_trials} trials failed in the simulation of cell "
+                                         f"{cell.name} (trial {int(failed[0])}: {describe_status(int(logs['status'][failed[0]]))}); "
+                                         f"{path} keeps them to look at")
                 writer.submit(plot_collected, out / "data", logs, path)  # data/tracking.png, data/hysteresis.png, drawn while train runs
                 finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
                                    "contact_lost_fraction": float(logs["contact_lost"].mean())})
