@@ -30,7 +30,7 @@ from pathlib import Path
 
 from .errors import UsageError
 
-__all__ = ["Cell", "CELL_NAMES", "DEFAULT_CELL", "load_cell", "check_cell", "cell_path", "FIELDS"]
+__all__ = ["Cell", "CELL_NAMES", "DEFAULT_CELL", "load_cell", "check_cell", "check_axis_step", "cell_path", "FIELDS", "MAX_AXIS_STEP"]
 
 DEFAULT_CELL = "study"
 """The cell of `softforce reproduce` and the other simulating jobs unless told otherwise."""
@@ -192,23 +192,14 @@ class Cell:
         sources = data.get("sources") or {}
         if not isinstance(sources, dict) or not all(isinstance(v, str) for v in sources.values()):
             raise UsageError(f"{where}: field 'sources' must be an object of field -> where its value comes from (text)")
-        from .plants.base import DIVERGED_FORCE_N, Plant
+        from .plants.base import DIVERGED_FORCE_N
 
         preload_n = float(s["k_eq_n_per_m"]) * float(data["preload_depth_m"])
         if preload_n >= DIVERGED_FORCE_N:
             raise UsageError(f"{where}: the preload force sponge.k_eq_n_per_m x preload_depth_m = {preload_n:.3g} N is at or beyond "
                              f"the {DIVERGED_FORCE_N:g} N at which a simulation counts as diverged: every rollout would fail at "
                              f"its first sample; lower the stiffness or the preload depth")
-        arm = data["arm"]
-        k_total = float(arm["stiffness_n_per_m"]) + float(s["k_eq_n_per_m"]) + sum(map(float, s["k_branch_n_per_m"]))
-        h_s = Plant.dt_s / Plant.n_substeps
-        step = h_s * math.sqrt(k_total / float(arm["mass_kg"]))
-        if step > MAX_AXIS_STEP:
-            raise UsageError(f"{where}: the axis plant cannot integrate this arm: its {h_s * 1e3:g} ms substep times "
-                             f"sqrt((arm.stiffness_n_per_m + the sponge's stiffnesses) / arm.mass_kg) = "
-                             f"sqrt({k_total:.4g} / {float(arm['mass_kg']):.4g}) is {step:.3g}, above {MAX_AXIS_STEP:g} (the study "
-                             f"cell's is 0.15; at 2 the integration is unstable, and a chattering tool reads as protective stops): "
-                             f"a heavier or softer arm, or a softer sponge")
+        check_axis_step(where, data["arm"], s)
         freeze = lambda d: tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in sorted(d.items()))  # noqa: E731
         sponge = {"k_eq_n_per_m": float(s["k_eq_n_per_m"]), "k_branch_n_per_m": [float(v) for v in s["k_branch_n_per_m"]],
                   "tau_branch_s": [float(v) for v in s["tau_branch_s"]]}
@@ -270,6 +261,39 @@ def load_cell(name_or_path: str | os.PathLike | Cell) -> Cell:
     except (OSError, UnicodeDecodeError, ValueError) as e:
         raise UsageError(f"cell file {path} is not readable JSON ({e})") from None
     return Cell.from_dict(data, where=f"cell file {path}")
+
+
+def check_axis_step(where: str, arm: dict, sponge: dict, stiffness_scale: float = 1.0) -> float:
+    """``h sqrt(k / m)`` of the axis plant on an arm and a sponge (`MAX_AXIS_STEP`); `UsageError` above it.
+
+    Args:
+      where: what the message names first (the cell file, or the option that scales the sponge).
+      arm: a cell's ``arm`` (``mass_kg``, ``stiffness_n_per_m``).
+      sponge: a cell's ``sponge`` (``k_eq_n_per_m``, ``k_branch_n_per_m``).
+      stiffness_scale: the sponge's stiffnesses scaled by this (a sweep's largest stiffness scale).
+
+    Examples:
+      >>> study = load_cell("study")
+      >>> round(check_axis_step("cell", study.arm, study.sponge), 2)
+      0.15
+      >>> check_axis_step("--stiffness 2000 on cell study", study.arm, study.sponge, 2000.0)
+      Traceback (most recent call last):
+      ...
+      softforce.errors.UsageError: --stiffness 2000 on cell study: the axis plant cannot integrate this arm: its 2 ms substep times sqrt((arm.stiffness_n_per_m + the sponge's stiffnesses) / arm.mass_kg) = sqrt(6.834e+06 / 6.76) is 2.01, above 1 (the study cell's is 0.15; at 2 the integration is unstable, and a chattering tool reads as protective stops): a heavier or softer arm, or a softer sponge
+    """
+    from .plants.base import Plant
+
+    k_sponge = float(sponge["k_eq_n_per_m"]) + sum(map(float, sponge["k_branch_n_per_m"]))
+    k_total = float(arm["stiffness_n_per_m"]) + stiffness_scale * k_sponge
+    h_s = Plant.dt_s / Plant.n_substeps
+    step = h_s * math.sqrt(k_total / float(arm["mass_kg"]))
+    if step > MAX_AXIS_STEP:
+        raise UsageError(f"{where}: the axis plant cannot integrate this arm: its {h_s * 1e3:g} ms substep times "
+                         f"sqrt((arm.stiffness_n_per_m + the sponge's stiffnesses) / arm.mass_kg) = "
+                         f"sqrt({k_total:.4g} / {float(arm['mass_kg']):.4g}) is {step:.3g}, above {MAX_AXIS_STEP:g} (the study "
+                         f"cell's is 0.15; at 2 the integration is unstable, and a chattering tool reads as protective stops): "
+                         f"a heavier or softer arm, or a softer sponge")
+    return step
 
 
 def check_cell(field: str, name_or_path) -> Cell:

@@ -7,6 +7,7 @@ import dataclasses
 import errno
 import json
 import os
+import re
 import sys
 from pathlib import Path
 from unittest import mock
@@ -647,3 +648,23 @@ def test_reproduce_stops_after_a_collection_whose_trials_failed(tmp_path, capsys
                       "--no-progress")
     assert rc == 1 and "collect: 5 of 5 trials failed in the simulation of cell unstable (trial 0: diverged" in err, err
     assert not (tmp_path / "run" / "stages" / "collect.json").exists() and not (tmp_path / "run" / "train").exists()
+
+
+def test_a_sweep_or_robust_whose_stiffest_sponge_the_axis_plant_cannot_integrate_is_refused(tmp_path):
+    """A 1 kg arm is fine on the cell's sponge (2 ms x sqrt(k/m) = 0.39) but not on 100 times it (1.22): the
+    rows would chatter into protective stops, read as the controller's failures."""
+    from softforce.cells import load_cell
+    from softforce.jobs.robustness import RobustnessConfig
+    from softforce.jobs.sweep import SweepConfig, run_sweep
+
+    cell = load_cell("study").to_dict()
+    cell["name"], cell["arm"]["mass_kg"] = "light", 1.0
+    path = tmp_path / "light.json"
+    path.write_text(json.dumps(cell))
+    message = "--stiffness 100 on cell light: the axis plant cannot integrate this arm"
+    with pytest.raises(UsageError, match=re.escape(message)):
+        run_sweep(tmp_path / "sweep", SweepConfig(cell=str(path), stiffness_scales=(1.0, 100.0), n_steps=100), progress=False)
+    assert not (tmp_path / "sweep").exists()
+    with pytest.raises(UsageError, match=re.escape(message)):
+        RobustnessConfig(cell=str(path), stiffness_scales=(1.0, 100.0))
+    RobustnessConfig(cell=str(path), stiffness_scales=(1.0, 100.0), plant="mjx")  # the MJX plant has its own arm

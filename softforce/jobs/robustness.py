@@ -77,7 +77,7 @@ import numpy as np
 
 from .. import trajectories as tr
 from .._io import OutputLock, atomic_write_json, write_manifest
-from ..cells import DEFAULT_CELL, check_cell, load_cell
+from ..cells import DEFAULT_CELL, check_axis_step, check_cell, load_cell
 from ..config import add_config_arguments, check_fields, from_args, grid, parse_values, to_dict
 from ..errors import UsageError, check_range
 from ..plants.base import MAX_LATENCY_STEPS
@@ -210,6 +210,10 @@ class RobustnessConfig:
             raise UsageError(f"RobustnessConfig.ac_train_episodes must be an integer in [0, 100] or None (got {v!r})")
         if self.plant not in ("axis", "mjx"):
             raise UsageError(f"RobustnessConfig.plant must be 'axis' or 'mjx' (got {self.plant!r})")
+        if self.plant == "axis":  # the stiffest sponge of the study, on the cell's arm
+            cell = load_cell(self.cell)
+            check_axis_step(f"--stiffness {max(self.stiffness_scales):g} on cell {cell.name}", cell.arm, cell.sponge,
+                            max(self.stiffness_scales))
 
     @property
     def shapes(self) -> tuple[str, ...]:

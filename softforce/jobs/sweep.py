@@ -59,9 +59,10 @@ import numpy as np
 
 from .. import trajectories as tr
 from .._io import OutputLock, atomic_write_json, write_manifest
-from ..cells import DEFAULT_CELL, check_cell, load_cell
+from ..cells import DEFAULT_CELL, check_axis_step, check_cell, load_cell
 from ..config import add_config_arguments, check_fields, from_args, grid, parse_values, to_dict
 from ..errors import UsageError, check_range
+from ..plants.axis import AxisPlant
 from ..rollout import SafetyLimits
 from ..plots import backend
 from .runner import ChunkPlan, Writer, assemble, check_run_folder, run_chunks
@@ -218,7 +219,11 @@ def run_sweep(
     writer = jax.process_index() == 0
     docs = {"config.json": to_dict(cfg)}
     if plant_params is None:  # make_evaluator simulates cfg.cell; a changed cell file does not resume the old chunks
-        docs["cell.json"] = load_cell(cfg.cell).to_dict()
+        cell = load_cell(cfg.cell)
+        docs["cell.json"] = cell.to_dict()
+        if plant is None or isinstance(plant, AxisPlant):  # the stiffest sponge swept, on the cell's arm
+            check_axis_step(f"--stiffness {max(cfg.stiffness_scales):g} on cell {cell.name}", cell.arm, cell.sponge,
+                            max(cfg.stiffness_scales))
     check_run_folder(out, docs, what="a sweep", write=writer)
     if writer:
         write_manifest(out, to_dict(cfg), seed=cfg.seed)
