@@ -296,6 +296,15 @@ def pytest_collection_finish(session):
 _DURATIONS = os.path.join(os.path.dirname(__file__), "scope_durations.json")
 
 
+_E2E_DOCTESTS = {
+    # 9.6 s, one unbatched float32 MJX step compiled for the module's example. In the fast suite:
+    # tests/test_mjx_plant.py's batched MJX program (reset, then steps; test_zero_command_holds_the_preload_force:
+    # the preload force k_eq x depth held, the example's printed value) and tests/test_render.py's MJX rollouts.
+    "softforce/plants/mjx.py::softforce.plants.mjx",
+}
+"""Doctests run in the ``e2e`` tier (`.ci/run` runs it after the README's command), each with its stand-in named."""
+
+
 def _scope(nodeid: str) -> str:
     """xdist's ``loadscope`` unit of a test: its module, or its class (benchmarks/bench_suite.py's `scope_of`)."""
     return nodeid.split("[", 1)[0].rsplit("::", 1)[0]
@@ -312,6 +321,8 @@ def pytest_collection_modifyitems(session, config, items):
     tests of a scope keep their order.
     """
     for item in items:
+        if item.nodeid in _E2E_DOCTESTS:
+            item.add_marker(pytest.mark.e2e)
         if item.get_closest_marker("e2e") is not None:
             item.add_marker(pytest.mark.slow)
     try:
