@@ -160,15 +160,17 @@ def _closed_loop(level: int, fusion_emitters: bool = False, expensive_passes_off
     return [np.asarray(x) for x in jax.tree_util.tree_leaves((trace, grad))]
 
 
-@pytest.mark.parametrize("option", [pytest.param("fusion_emitters", marks=pytest.mark.e2e), "expensive_passes_off"])
+@pytest.mark.e2e
+@pytest.mark.parametrize("option", ["fusion_emitters", "expensive_passes_off"])
 def test_the_suites_xla_flag_changes_no_bits(option):
     """softforce (`softforce._startup`), its jobs (`softforce.jit.fast_jit`) and the suite compile with the CPU
     fusion emitters off and LLVM's expensive passes off; at the user's optimisation level XLA's defaults give
     the same bits on a closed-loop rollout and its gradient.
 
-    The fusion emitters' case is ``e2e`` (7 s: XLA's emitters compile this loop slowly). In the fast suite: the
-    same comparison for LLVM's expensive passes, and tests/test_mjx_plant.py's float64 MJX run against MuJoCo's C
-    engine, which the emitters' setting would move first."""
+    ``e2e`` (7 s each: the user's level compiles this loop twice). In the fast suite:
+    `test_the_suites_optimisation_level_moves_results_only_at_float32_rounding` (the same loop at the suite's
+    flags and the user's level), and tests/test_mjx_plant.py's float64 MJX run against MuJoCo's C engine to 1e-10,
+    which either flag's change of the arithmetic would move first."""
     if jax.default_backend() != "cpu":
         pytest.skip("a CPU compiler option")
     flipped = {"fusion_emitters": True, "expensive_passes_off": False}

@@ -624,7 +624,7 @@ def test_a_collection_whose_trials_failed_exits_1_and_its_log_is_refused_downstr
     cell["name"], cell["arm"] = "unstable", {"mass_kg": 0.1, "stiffness_n_per_m": 1e8, "damping_ns_per_m": 0.0}
     (tmp_path / "unstable.json").write_text(json.dumps(cell))
     rc, _, err = _run(capsys, "collect", "--out", tmp_path / "col", "--cell", tmp_path / "unstable.json", "--trials", "2",
-                      "--samples", "100", "--no-progress")
+                      "--samples", "400", "--no-progress")  # the 2 x 400 program of tests/test_faults.py's collection
     assert rc == 1 and "2 of 2 trials failed in the simulation (trial 0: diverged" in err, err
     log = tmp_path / "col" / "logs.csv"
     with pytest.raises(UsageError, match=r"its sidecar marks 2 of 2 trials as failed in the simulation \(trial 0: diverged"):
