@@ -34,6 +34,7 @@ from flax import struct
 from .errors import UsageError, check_range
 
 __all__ = [
+    "MAX_GAINS",
     "ControlInput",
     "Controller",
     "PParams",
@@ -82,6 +83,11 @@ class ControlInput:
         f = lambda x: jnp.asarray(x, dtype=float)  # noqa: E731
         return cls(f(force_n), f(z_m), f(force_ref_n), f(z_ref_m), f(z_ref_rate_mps), jnp.asarray(step, jnp.int32),
                    jnp.asarray(active, bool))
+
+
+MAX_GAINS = {"kp_mps_per_n": 1.0, "ki_mps_per_ns": 10.0, "ff_scale": 10.0}
+"""The largest gains the fixed-gain controllers take: kp (m/s per N), ki (m/s per N s), the feedforward's weight
+(dimensionless). Their ``validate``, the jobs' options and `softforce.jobs.tune_grad`'s projection use them."""
 
 
 class Controller(abc.ABC):
@@ -181,7 +187,7 @@ class PController(Controller):
         return state, params.kp_mps_per_n * e
 
     def validate(self, params):
-        check_range("PParams.kp_mps_per_n", params.kp_mps_per_n, 0.0, 1.0)
+        check_range("PParams.kp_mps_per_n", params.kp_mps_per_n, 0.0, MAX_GAINS["kp_mps_per_n"])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -202,8 +208,8 @@ class PIController(Controller):
         return IntegralState(integral), params.kp_mps_per_n * e + params.ki_mps_per_ns * integral
 
     def validate(self, params):
-        check_range("PIParams.kp_mps_per_n", params.kp_mps_per_n, 0.0, 1.0)
-        check_range("PIParams.ki_mps_per_ns", params.ki_mps_per_ns, 0.0, 10.0)
+        check_range("PIParams.kp_mps_per_n", params.kp_mps_per_n, 0.0, MAX_GAINS["kp_mps_per_n"])
+        check_range("PIParams.ki_mps_per_ns", params.ki_mps_per_ns, 0.0, MAX_GAINS["ki_mps_per_ns"])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -272,9 +278,9 @@ class FeedforwardPIController(Controller):
         return FeedforwardState(integral, fstate, z_filt, v_ff), v
 
     def validate(self, params):
-        check_range("FeedforwardParams.kp_mps_per_n", params.kp_mps_per_n, 0.0, 1.0)
-        check_range("FeedforwardParams.ki_mps_per_ns", params.ki_mps_per_ns, 0.0, 10.0)
-        check_range("FeedforwardParams.ff_scale", params.ff_scale, 0.0, 10.0)
+        check_range("FeedforwardParams.kp_mps_per_n", params.kp_mps_per_n, 0.0, MAX_GAINS["kp_mps_per_n"])
+        check_range("FeedforwardParams.ki_mps_per_ns", params.ki_mps_per_ns, 0.0, MAX_GAINS["ki_mps_per_ns"])
+        check_range("FeedforwardParams.ff_scale", params.ff_scale, 0.0, MAX_GAINS["ff_scale"])
         check_range("FeedforwardParams.warmup_samples", params.warmup_samples, 0, None)
 
 

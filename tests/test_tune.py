@@ -200,11 +200,11 @@ def test_benchmark_paper_grid_beaten_at_a_tenth_of_the_rollouts():
 def test_tuned_gains_stay_within_what_the_controller_allows():
     """From kp = 1 and ki = 10 the descent pushed ki beyond 10 m/s per N s, and tune wrote gains that the
     controllers, render and robust refuse (the audit: kp = 3.8, ki = 2.2e5); each step is now projected."""
-    from softforce.control import PIController, PIParams
-    from softforce.jobs.tune_grad import GAIN_HIGH, at_bounds
+    from softforce.control import MAX_GAINS, PIController, PIParams
+    from softforce.jobs.tune_grad import at_bounds
 
     cfg = TuneConfig(sensors="ideal", n_steps=100, iterations=3, batch=1, init_kp=1.0, init_ki=10.0, learning_rate=0.1)
     res = tune(cfg)  # the program of test_adam_lowers_the_cost
-    assert res.gains["ki_mps_per_ns"] == pytest.approx(GAIN_HIGH["ki_mps_per_ns"]) and at_bounds(res.gains) == ["ki_mps_per_ns"]
-    assert max(res.history["ki_mps_per_ns"]) <= GAIN_HIGH["ki_mps_per_ns"] * (1 + 1e-6)
+    assert res.gains["ki_mps_per_ns"] == pytest.approx(MAX_GAINS["ki_mps_per_ns"]) and at_bounds(res.gains) == ["ki_mps_per_ns"]
+    assert max(res.history["ki_mps_per_ns"]) <= MAX_GAINS["ki_mps_per_ns"] * (1 + 1e-6)
     PIController().check(PIParams(res.gains["kp_mps_per_n"], res.gains["ki_mps_per_ns"]))

@@ -43,7 +43,7 @@ from ..jit import fast_jit
 from ..rollout import batch_axes, rollout_batch
 from .runner import check_run_folder
 
-__all__ = ["CollectConfig", "collect", "write_collected", "plot_collected", "add_arguments", "config_from_args", "main"]
+__all__ = ["CollectConfig", "collect", "failed_trials", "write_collected", "plot_collected", "add_arguments", "config_from_args", "main"]
 
 FAMILIES = ("study_sinusoid", "study_step", "sinusoid", "multisine", "steps")
 
@@ -417,13 +417,28 @@ def main(args) -> int:
     lost = logs["contact_lost"].mean()
     print(f"wrote {path} ({logs['z'].size} samples, {cfg.n_trials} trials, contact lost in {lost:.1%} of samples)")
     print(f"outputs in {out}/ (logs.csv, logs.csv.json, tracking.png, hysteresis.png, config.json, manifest.json)")
-    failed = np.flatnonzero(np.asarray(logs["status"]) != 0)
-    if failed.size:
-        from ..plants.base import describe_status
-
-        print(f"softforce collect: {failed.size} of {cfg.n_trials} trials failed in the simulation (trial {int(failed[0])}: "
-              f"{describe_status(int(logs['status'][failed[0]]))}): logs.csv keeps them to look at, and train, identify "
-              f"and calibrate refuse it; a cell the plant cannot simulate? (softforce sweep and robust flag the same)",
-              file=sys.stderr)
+    failed = failed_trials(logs)
+    if failed:
+        print(f"softforce collect: {failed}: logs.csv keeps them to look at, and train, identify and calibrate refuse it; "
+              f"a cell the plant cannot simulate? (softforce sweep and robust flag the same)", file=sys.stderr)
         return 1
     return 0
+
+
+def failed_trials(logs: dict, where: str = "") -> str | None:
+    """``"N of M trials failed in the simulation<where> (trial i: what)"`` of `collect`'s logs, or None if none did.
+
+    Examples:
+      >>> failed_trials({"status": np.array([0, 2, 0])})
+      '1 of 3 trials failed in the simulation (trial 1: diverged (tool further than 0.2 m from the sponge or force above 10 kN))'
+      >>> failed_trials({"status": np.zeros(3, int)}) is None
+      True
+    """
+    from ..plants.base import describe_status
+
+    status = np.asarray(logs["status"])
+    failed = np.flatnonzero(status != 0)
+    if not failed.size:
+        return None
+    return (f"{failed.size} of {status.size} trials failed in the simulation{where} (trial {int(failed[0])}: "
+            f"{describe_status(int(status[failed[0]]))})")

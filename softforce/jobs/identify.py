@@ -67,6 +67,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._io import OutputLock, atomic_write_json, write_manifest
+from ..cells import FIELDS
 from ..config import add_config_arguments, check_fields, from_args, to_dict
 from ..errors import UsageError, check_range
 from ..plots import Loop, hysteresis, new_figure, save_figure
@@ -405,8 +406,10 @@ def main(args) -> int:
     return 0
 
 
-_INIT_HIGH = {"_ns_per_m": (1e6, "N s/m"), "_n_per_m": (1e6, "N/m"), "_s": (1e4, "s")}
-"""The largest plausible starting values, by unit (the ranges of a cell file's sponge, `softforce.cells.FIELDS`)."""
+_INIT_HIGH = {"_ns_per_m": (FIELDS["arm.damping_ns_per_m"][1], "N s/m"), "_n_per_m": (FIELDS["sponge.k_eq_n_per_m"][1], "N/m"),
+              "_s": (FIELDS["sponge.tau_branch_s"][1], "s")}
+"""The largest plausible starting values, by unit: a cell file's ranges (`softforce.cells.FIELDS`; a damping as the
+arm's, the only one a cell file has)."""
 
 
 def load_init(path, cfg: IdentifyConfig) -> dict:

@@ -60,6 +60,7 @@ import numpy as np
 from .. import trajectories as tr
 from .._io import atomic_write_json, write_manifest
 from ..cells import DEFAULT_CELL, check_cell, load_cell
+from ..control import MAX_GAINS
 from ..errors import UsageError, check_range
 from .render_draw import render_trace, require_mp4
 from .render_gl import BACKENDS, gl_backend
@@ -147,12 +148,12 @@ class RenderConfig:
         if self.controller.endswith("+FF") and self.from_run is None:
             raise UsageError(f"controller {self.controller} needs the neural model of a reproduce run: pass --from RUN_DIR")
         if self.kp_mps_per_n is not None:
-            check_range("kp_mps_per_n", self.kp_mps_per_n, 0.0, 1.0)
+            check_range("kp_mps_per_n", self.kp_mps_per_n, 0.0, MAX_GAINS["kp_mps_per_n"])
         if self.ki_mps_per_ns is not None:
             if self.controller in ("P", "P+FF") and self.ki_mps_per_ns != 0.0:
                 raise UsageError(f"controller {self.controller} has no integral gain (got ki {self.ki_mps_per_ns}); "
                                  "use PI or PI+FF, or give kp only")
-            check_range("ki_mps_per_ns", self.ki_mps_per_ns, 0.0, 10.0)
+            check_range("ki_mps_per_ns", self.ki_mps_per_ns, 0.0, MAX_GAINS["ki_mps_per_ns"])
         check_range("seconds", self.seconds, 0.0, 600.0, low_inclusive=False)
         check_range("fps", self.fps, 0.0, tr.SAMPLE_RATE_HZ, low_inclusive=False)
         check_frame_size(self.width, self.height)

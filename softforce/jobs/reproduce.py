@@ -235,18 +235,14 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
         with CompileAhead(ahead):
             # 1. collect
             if collected := stage("collect"):
-                from .collect import CollectConfig, collect, plot_collected, write_collected
+                from .collect import CollectConfig, collect, failed_trials, plot_collected, write_collected
 
                 ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant, cell=cfg.cell)
                 logs = collect(ccfg, progress=progress)
                 path = write_collected(out / "data", logs, ccfg)
-                failed = np.flatnonzero(np.asarray(logs["status"]) != 0)
-                if failed.size:  # the stage is not finished: no model is trained on a failed simulation
-                    from ..plants.base import describe_status
-
-                    raise SoftforceError(f"collect: {failed.size} of {ccfg.n_trials} trials failed in the simulation of cell "
-                                         f"{cell.name} (trial {int(failed[0])}: {describe_status(int(logs['status'][failed[0]]))}); "
-                                         f"{path} keeps them to look at")
+                failed = failed_trials(logs, f" of cell {cell.name}")
+                if failed:  # the stage is not finished: no model is trained on a failed simulation
+                    raise SoftforceError(f"collect: {failed}; {path} keeps them to look at")
                 writer.submit(plot_collected, out / "data", logs, path)  # data/tracking.png, data/hysteresis.png, drawn while train runs
                 finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
                                    "contact_lost_fraction": float(logs["contact_lost"].mean())})

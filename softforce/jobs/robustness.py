@@ -177,7 +177,7 @@ class RobustnessConfig:
 
     def __post_init__(self):
         check_fields(self)
-        check_cell("RobustnessConfig.cell", self.cell)
+        cell = check_cell("RobustnessConfig.cell", self.cell)
         if self.controllers is not None:
             if len(self.controllers) == 0:
                 raise UsageError(f"RobustnessConfig.controllers needs at least one of {', '.join(CONTROLLERS)}")
@@ -211,7 +211,6 @@ class RobustnessConfig:
         if self.plant not in ("axis", "mjx"):
             raise UsageError(f"RobustnessConfig.plant must be 'axis' or 'mjx' (got {self.plant!r})")
         if self.plant == "axis":  # the stiffest sponge of the study, on the cell's arm
-            cell = load_cell(self.cell)
             check_axis_step(f"--stiffness {max(self.stiffness_scales):g} on cell {cell.name}", cell.arm, cell.sponge,
                             max(self.stiffness_scales))
 

@@ -61,6 +61,7 @@ from .. import trajectories as tr
 from .._io import OutputLock, atomic_write_json, write_manifest
 from ..cells import DEFAULT_CELL, check_axis_step, check_cell, load_cell
 from ..config import add_config_arguments, check_fields, from_args, grid, parse_values, to_dict
+from ..control import MAX_GAINS
 from ..errors import UsageError, check_range
 from ..plants.axis import AxisPlant
 from ..rollout import SafetyLimits
@@ -137,8 +138,8 @@ class SweepConfig:
         for name in ("kp", "ki", "references", "stiffness_scales", "recovery_scales"):
             if len(getattr(self, name)) == 0:
                 raise UsageError(f"SweepConfig.{name} needs at least one value")
-        check_range("SweepConfig.kp", self.kp, 0.0, 1.0, low_inclusive=False)
-        check_range("SweepConfig.ki", self.ki, 0.0, 10.0)
+        check_range("SweepConfig.kp", self.kp, 0.0, MAX_GAINS["kp_mps_per_n"], low_inclusive=False)
+        check_range("SweepConfig.ki", self.ki, 0.0, MAX_GAINS["ki_mps_per_ns"])
         check_range("SweepConfig.stiffness_scales", self.stiffness_scales, 0.0, 100.0, low_inclusive=False)
         check_range("SweepConfig.recovery_scales", self.recovery_scales, 0.0, 100.0, low_inclusive=False)
         for ref in self.references:

@@ -53,6 +53,7 @@ from .. import trajectories as tr
 from .._io import OutputLock, atomic_write_json, write_manifest
 from ..cells import DEFAULT_CELL, check_cell, load_cell
 from ..config import add_config_arguments, check_fields, from_args, to_dict
+from ..control import MAX_GAINS
 from ..errors import UsageError, check_range
 from ..plots import backend, new_figure, save_figure
 from ..rollout import rollout
@@ -60,7 +61,6 @@ from .runner import Writer, check_run_folder, file_digest
 from .study import KI_RANGE, KP_RANGE, load_feedforward, model_folder, parse_reference
 from .tune_eval import benchmark, evaluate
 from .tune_grad import (
-    GAIN_HIGH,
     TuneResult,
     at_bounds,
     cached_program,
@@ -164,9 +164,9 @@ class TuneConfig:
         check_range("TuneConfig.b1", self.b1, 0.0, 1.0, high_inclusive=False)
         check_range("TuneConfig.b2", self.b2, 0.0, 1.0, high_inclusive=False)
         check_range("TuneConfig.clip_norm", self.clip_norm, 0.0, None, low_inclusive=False)
-        check_range("TuneConfig.init_kp", self.init_kp, 0.0, 1.0, low_inclusive=False)
-        check_range("TuneConfig.init_ki", self.init_ki, 0.0, 10.0, low_inclusive=False)
-        check_range("TuneConfig.init_ff_scale", self.init_ff_scale, 0.0, 10.0, low_inclusive=False)
+        check_range("TuneConfig.init_kp", self.init_kp, 0.0, MAX_GAINS["kp_mps_per_n"], low_inclusive=False)
+        check_range("TuneConfig.init_ki", self.init_ki, 0.0, MAX_GAINS["ki_mps_per_ns"], low_inclusive=False)
+        check_range("TuneConfig.init_ff_scale", self.init_ff_scale, 0.0, MAX_GAINS["ff_scale"], low_inclusive=False)
         lo, hi = self.stiffness_range  # a pair: check_fields
         check_range("TuneConfig.stiffness_range", (lo, hi), 0.0, 100.0, low_inclusive=False)
         if lo > hi:
@@ -308,7 +308,7 @@ def main(args) -> int:
               + (f", ff_scale={g['ff_scale']:.3g}" if "ff_scale" in g else "")
               + f"; held-out cost {doc['heldout_cost']:.5g} N^2; {res.rollouts} rollouts in {res.wall_s:.1f} s")
         for name in at_bounds(g):
-            print(f"warning: {name} = {g[name]:.4g} is the largest the controller allows ({GAIN_HIGH[name]:g}): the descent "
+            print(f"warning: {name} = {g[name]:.4g} is the largest the controller allows ({MAX_GAINS[name]:g}): the descent "
                   f"was stopped there; a smaller --lr or another start (--init-kp, --init-ki) may find an inner optimum",
                   file=sys.stderr)
         if args.benchmark:

@@ -34,6 +34,7 @@ import numpy as np
 from .. import trajectories as tr
 from ..cells import load_cell
 from ..contact import default_sponge, scaled_sponge
+from ..control import MAX_GAINS
 from ..errors import SoftforceError
 from ..jit import BoundJit
 from ..optim import cosine_decay, with_hyperparams
@@ -42,7 +43,6 @@ from ..sensors import SensorParams
 from .study import make_controller, parse_reference
 
 __all__ = [
-    "GAIN_HIGH",
     "ROLLOUTS_PER_GRADIENT",
     "at_bounds",
     "TuneResult",
@@ -111,21 +111,20 @@ def initial_theta(cfg, with_ff: bool = False) -> dict:
     return theta
 
 
-GAIN_HIGH = {"kp_mps_per_n": 1.0, "ki_mps_per_ns": 10.0, "ff_scale": 10.0}
-"""The largest gains `tune` returns: the controllers' allowed ranges (`softforce.control`: kp in m/s per N, ki in
-m/s per N s, the feedforward's weight dimensionless). Each Adam step is projected onto them."""
-_THETA_HIGH = {"log_kp": float(np.log(GAIN_HIGH["kp_mps_per_n"])), "log_ki": float(np.log(GAIN_HIGH["ki_mps_per_ns"])),
-               "log_ff_scale": float(np.log(GAIN_HIGH["ff_scale"]))}
+_THETA_HIGH = {"log_kp": float(np.log(MAX_GAINS["kp_mps_per_n"])), "log_ki": float(np.log(MAX_GAINS["ki_mps_per_ns"])),
+               "log_ff_scale": float(np.log(MAX_GAINS["ff_scale"]))}
+"""The log-parameters' upper bounds: each Adam step of `tune` is projected onto the controllers' gains
+(`softforce.control.MAX_GAINS`)."""
 
 
 def at_bounds(gains: dict) -> list[str]:
-    """The names of `gains` that sit on their upper bound (`GAIN_HIGH`), where the projection stopped them.
+    """The names of `gains` that sit on their upper bound (`softforce.control.MAX_GAINS`), where the projection stopped them.
 
     Examples:
       >>> at_bounds({"kp_mps_per_n": 1.0, "ki_mps_per_ns": 0.5})
       ['kp_mps_per_n']
     """
-    return [k for k, v in gains.items() if k in GAIN_HIGH and float(v) >= GAIN_HIGH[k] * (1 - 1e-6)]
+    return [k for k, v in gains.items() if k in MAX_GAINS and float(v) >= MAX_GAINS[k] * (1 - 1e-6)]
 
 
 def _gains_of_exp(exp_theta: dict, cfg, ff=None) -> dict:
@@ -349,9 +348,8 @@ def _optimizer_programs():
     """`tune`'s host side as two jitted programs that serve every `TuneConfig` and batch shape: ``init(theta, hp)``
     and ``step(theta, state, costs, grads, hp) -> (theta, state, mean cost, gradient norm, exp(theta) before the step)``.
 
-    The optimiser is ``clip_by_global_norm`` then ``adam`` (optax) with their settings as traced hyperparameters,
-    each step projected onto the controllers' allowed gains (`GAIN_HIGH`),
-    (`optax.inject_hyperparams`), the learning rate decaying by cosine (`softforce.optim.cosine_decay`)
+    The optimiser is ``clip_by_global_norm`` then ``adam`` (optax) with their settings as traced hyperparameters
+    (`optax.inject_hyperparams`), each step projected onto the controllers' allowed gains (`softforce.control.MAX_GAINS`), the learning rate decaying by cosine (`softforce.optim.cosine_decay`)
     from ``learning_rate`` to ``final_lr_fraction`` of it over ``iterations`` steps. A non-finite gradient is
     replaced by zeros (the step is skipped, the moments decay). Another learning rate, decay or seed compiles
     nothing new (tests/test_tune.py).
@@ -370,7 +368,7 @@ def _optimizer_programs():
         grad = jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(gnorm), g, jnp.zeros_like(g)), grad)
         lr = cosine_decay(hp["learning_rate"], state.count, hp["iterations"], hp["final_lr_fraction"])
         updates, state = opt.update(grad, with_hyperparams(state, learning_rate=lr), theta)
-        new = {k: jnp.minimum(v, _THETA_HIGH[k]) for k, v in optax.apply_updates(theta, updates).items()}  # GAIN_HIGH
+        new = {k: jnp.minimum(v, _THETA_HIGH[k]) for k, v in optax.apply_updates(theta, updates).items()}  # MAX_GAINS
         return new, state, jnp.mean(costs), gnorm, jax.tree_util.tree_map(jnp.exp, theta)
 
     return jax.jit(init), jax.jit(step)
