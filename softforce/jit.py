@@ -149,23 +149,31 @@ class CompileAhead:
     """
 
     def __init__(self, calls, *, max_workers: int | None = None):
-        self._queue = collections.deque(calls)
+        self._calls = list(calls)
+        self._ready = [threading.Event() for _ in self._calls]
+        self._queue = collections.deque(range(len(self._calls)))
         self._stop = threading.Event()
         self._done = 0
         self._lock = threading.Lock()
         workers = min(len(self._queue), (os.cpu_count() or 1) if max_workers is None else max(0, max_workers))
         self._threads = [threading.Thread(target=self._work, name=f"softforce-compile-{i}", daemon=True)
                          for i in range(workers)]
+        if not self._threads:  # nothing compiles here: the calls compile where they run
+            for ready in self._ready:
+                ready.set()
         for t in self._threads:
             t.start()
 
     def _work(self) -> None:
         while not self._stop.is_set():
             try:
-                call = self._queue.popleft()
+                i = self._queue.popleft()
             except IndexError:
                 return
-            _compile(call)
+            try:
+                _compile(self._calls[i])
+            finally:
+                self._ready[i].set()
             with self._lock:
                 self._done += 1
 
@@ -180,10 +188,21 @@ class CompileAhead:
         for t in self._threads:
             t.join()
 
+    def wait_for(self, fn) -> None:
+        """Block until the calls of `fn` (the same object) are compiled, or will not be (cancelled); at once if none.
+
+        A caller that runs `fn` while the others still compile waits here rather than compile it a second time.
+        """
+        for (f, _), ready in zip(self._calls, self._ready):
+            if f is fn:
+                ready.wait()
+
     def cancel(self) -> None:
         """Start no further compile; block until the ones under way end (XLA cannot stop one midway)."""
         self._stop.set()
         self.wait()
+        for ready in self._ready:
+            ready.set()
 
     def __enter__(self) -> "CompileAhead":
         return self

@@ -266,6 +266,42 @@ def test_compile_ahead_compiles_beside_the_caller_and_stops_on_an_error():
     assert CompileAhead(calls, max_workers=0).compiled == 0
 
 
+def test_wait_for_waits_for_its_own_programs_compile_only(monkeypatch):
+    """`CompileAhead.wait_for` (reproduce's work beside collect and train waits there for its programs rather than
+    compile them twice): it returns once that call's compile is done, at once for a function not among the
+    calls, and never blocks on a call that a cancel left uncompiled."""
+    import threading
+    import time
+
+    import softforce.jit as sj
+
+    done, started = [], threading.Event()
+
+    def slow_compile(call):
+        started.set()
+        time.sleep(0.2)
+        done.append(call[0])
+
+    monkeypatch.setattr(sj, "_compile", slow_compile)
+    first, second = object(), object()
+    with sj.CompileAhead([(first, ()), (second, ())], max_workers=1) as ahead:
+        ahead.wait_for(object())  # not among the calls
+        assert done == []
+        ahead.wait_for(first)
+        assert done == [first]
+        ahead.wait_for(second)
+        assert done == [first, second]
+    started.clear()
+    with pytest.raises(RuntimeError, match="collect failed"):
+        with sj.CompileAhead([(first, ()), (second, ())], max_workers=1) as ahead:
+            started.wait()
+            raise RuntimeError("collect failed")
+    t = time.perf_counter()
+    ahead.wait_for(second)  # cancelled before its compile began
+    assert time.perf_counter() - t < 0.1 and done.count(second) == 1
+    sj.CompileAhead([(first, ())], max_workers=0).wait_for(first)  # compiles nothing: nothing to wait for
+
+
 def test_compile_seconds_are_the_union_of_the_spans_of_every_thread():
     """Compiles in several threads (`CompileAhead`, `compile_together`) overlap and end out of order: the
     summary's compile seconds count each instant once, so they never exceed the wall time."""

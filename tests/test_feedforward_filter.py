@@ -82,11 +82,15 @@ def test_reproduce_tunes_with_the_models_filter(run_dir, tmp_path, monkeypatch):
         (out / "stages" / f"{name}.json").write_text((run_dir / "stages" / f"{name}.json").read_text())
     (out / "train").symlink_to(run_dir / "train")
     (out / "data").symlink_to(run_dir / "data")
-    seen = []
+    seen, real = [], reproduce.fixed_cases_fn
 
     def search_factory(*args, **kwargs):
+        real_search = real(*args, **kwargs)
+
         def search(kp, ki, ffw, ref, ff, keys):
-            seen.append(ff)
+            if float(ffw) == 0.0:  # P and PI: searched without the model (their feedforward weight is 0)
+                return real_search(kp, ki, ffw, ref, ff, keys)
+            seen.append(ff)  # P+FF's first search
             raise _Stop
 
         return search

@@ -243,6 +243,50 @@ def test_the_compiled_ahead_calls_are_the_calls_reproduce_makes(tiny_study, tmp_
     assert rp._ahead_calls(cfg, cell, tiny_study, done, plant, plant, tcfg, tune_keys, eval_keys) == []  # all done
 
 
+def test_p_and_pi_are_searched_without_the_model_to_the_trained_models_bits(tiny_study):
+    """P's and PI's searches run before the model exists (beside collect and train), with `_model_free_ff`: their
+    feedforward weight is 0, and the scores are the bits of the same searches with the trained model."""
+    from softforce.jobs import reproduce as rp
+    from softforce.jobs.evaluate import fixed_cases_fn
+    from softforce.jobs.runner import Stages
+    from softforce.jobs.study import KI_RANGE, KP_RANGE, gain_candidates, load_feedforward
+    from softforce.training import TrainConfig
+
+    cfg = rp.SCALES["tiny"]
+    cell, plant = load_cell(cfg.cell), rp._plant("axis")
+    tune_keys, _ = rp._study_keys(cfg.seed, cfg.tune_seeds, cfg.eval_seeds)
+    trained = load_feedforward(tiny_study / Stages(tiny_study).load("train")["model_dir"])
+    free = rp._model_free_ff(TrainConfig(epochs=cfg.epochs, seed=cfg.seed))
+    assert float(np.abs(np.asarray(trained["neural"].kernels[0])).max()) > 0  # a trained network, not zeros
+    search = fixed_cases_fn(plant, cell, False, True)
+    for name in rp.MODEL_FREE:
+        c = gain_candidates(name, cfg.n_candidates, KP_RANGE, KI_RANGE)
+        got, want = (search(*rp._search_args(name, "sinusoid", c, ff, tune_keys))[0] for ff in (free, trained))
+        for k in want:
+            np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]), err_msg=f"{name}: {k}")
+
+
+def test_the_work_beside_collect_and_train_gives_the_in_order_runs_bits(copy_of_tiny_study, tiny_study, tmp_path):
+    """A fresh run (the suite's tiny study) runs P's and PI's searches, the actor-critic's search and the
+    evaluation's multi-trial loop in a thread beside collect and train. Resumed after train, a run does them in
+    order, in the stages: the same results and traces, bit for bit."""
+    from softforce.jobs import reproduce as rp
+
+    want = json.loads((tiny_study / "results.json").read_text())
+    assert want["timings_s"]["beside_collect_and_train"] > 0  # the suite's run did work beside them
+    run = copy_of_tiny_study(tmp_path / "run")
+    for name in ("tune.json", "tune_ac.json", "evaluate.json", "traces.npz", "timings.json"):
+        (run / "stages" / name).unlink()
+    lines = []
+    res = rp.reproduce(run, rp.SCALES["tiny"], progress=False, log=lines.append)
+    assert sum("done earlier, skipped" in line for line in lines) == 2, lines
+    assert not any("beside collect and train" in line for line in lines), lines
+    assert "beside_collect_and_train" not in res["timings_s"]
+    res.pop("timings_s"), want.pop("timings_s")
+    assert json.loads(json.dumps(res)) == want
+    assert (run / "stages" / "traces.npz").read_bytes() == (tiny_study / "stages" / "traces.npz").read_bytes()
+
+
 @pytest.mark.e2e
 def test_a_run_that_compiles_ahead_gives_the_same_bits(tiny_study, tmp_path):
     """Off the CPU, reproduce compiles its searches and evaluation while collect and train run. Forced on here, on

@@ -15,10 +15,14 @@ finished stages):
 6. ``report``: ``results.json``, ``tables.md``, PNG plots, a one-screen summary and every tuned
    controller saved under ``controllers/`` (`softforce.online.load_controller`).
 
-Off the CPU, the programs of stages 3 to 5 compile while stages 1 and 2 run (`softforce.jit.CompileAhead`:
-they depend on those stages' shapes, not their values); on a CPU, XLA runs stages 1 and 2 on every core
-(on 2 cores, compiling beside them made the run slower: docs/performance.md). ``SOFTFORCE_COMPILE_AHEAD=1``
-compiles ahead on a CPU too (a host with cores to spare), ``=0`` nowhere; the results are the same bits.
+The work of stages 3 to 5 that needs neither the logs nor the model (P's and PI's searches, the actor-critic's
+search, and the evaluation's multi-trial loop of the actor-critic and the protocol check) runs in a thread
+while stages 1 and 2 run: the same calls, so the same bits, and the stages' seconds in ``timings_s`` count it
+(so they add up to more than the run's wall time). Off the CPU, the programs of stages 3 to 5 also compile
+while stages 1 and 2 run (`softforce.jit.CompileAhead`: they depend on those stages' shapes, not their values);
+on a CPU, XLA runs stages 1 and 2 on every core (on 2 cores, compiling every program beside them did not pay:
+docs/performance.md). ``SOFTFORCE_COMPILE_AHEAD=1`` compiles ahead on a CPU too (a host with cores to spare),
+``=0`` nowhere; the results are the same bits.
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Literal
 
@@ -65,6 +71,7 @@ from .study import (
     AC_FAITHFUL,
     AC_RANGES,
     CONTROLLERS,
+    FF_CONTROLLERS,
     FIXED_GAIN,
     KI_RANGE,
     KP_RANGE,
@@ -166,7 +173,8 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
       MSE (N^2, mean, std and per seed), contact losses, failed trials and (steps) transitions
       (samples); the tuned gains (m/s per N, m/s per N s) with their search ranges; the cell;
       the protocol check; the findings with their verdicts; the model's test MAE (m/s) and
-      the stages' seconds (their plots, drawn by a background `Writer` beside the next stages, not counted).
+      the stages' seconds (their plots, drawn by a background `Writer` beside the next stages, not counted; the work
+      run beside collect and train counted in its stage).
 
     Raises:
       UsageError: `out_dir` holds a run with another configuration.
@@ -182,8 +190,6 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
       ...
       softforce.errors.UsageError: ... holds a reproduce run with other settings ...
     """
-    from tqdm import tqdm
-
     from .progress import enabled, gpu_preset_note
 
     progress = enabled(progress)  # also off with --no-progress, or where stderr is not a terminal
@@ -214,77 +220,87 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
             timings[name] = -time.time()
             return True
 
-        def finish(name, obj):
+        def finish(name, obj, beside_s=0.0):
             stages.save(name, obj)
-            timings[name] += time.time()
+            timings[name] += time.time() + beside_s
             stages.save("timings", timings)  # a copy, written after the stage's record
-            log(f"[{name}] finished in {timings[name]:.1f} s")
+            log(f"[{name}] finished in {timings[name]:.1f} s" + (f" ({beside_s:.1f} s of it beside collect and train)" if beside_s else ""))
 
         tune_plant, eval_plant = _plant(cfg.tune_plant), _plant(cfg.eval_plant)
         tune_keys, eval_keys = _study_keys(cfg.seed, cfg.tune_seeds, cfg.eval_seeds)
         from ..training import TrainConfig
 
         tcfg = TrainConfig(epochs=cfg.epochs, seed=cfg.seed)
+        free_ff = _model_free_ff(tcfg)
 
         # The searches' and the evaluation's programs depend on the shapes of collect's and train's results, not on
         # their values: off the CPU they compile while those stages run. On a CPU, XLA runs collect and train on
         # every core, and a compile beside them slowed them 2-3x (docs/performance.md): nothing compiles ahead.
+        # The work that needs neither the logs nor the model runs beside them, in a thread (`_model_free_work`).
         trained = functools.cache(lambda model_dir: load_feedforward(out / model_dir))  # a resumed run reads the model once
+        quiet = Stages(out, log=lambda _: None)
         ahead = [] if not compile_ahead else _ahead_calls(
-            cfg, cell, out, Stages(out, log=lambda _: None), tune_plant, eval_plant, tcfg, tune_keys, eval_keys, load_ff=trained)
-        with CompileAhead(ahead):
-            # 1. collect
-            if collected := stage("collect"):
-                from .collect import CollectConfig, collect, failed_trials, plot_collected, write_collected
+            cfg, cell, out, quiet, tune_plant, eval_plant, tcfg, tune_keys, eval_keys, load_ff=trained)
+        todo = {name: not quiet.done(name, arrays="traces" if name == "evaluate" else None) for name in MODEL_FREE_STAGES}
+        beside = any(todo.values()) and not (quiet.done("collect") and quiet.done("train"))
+        stop = threading.Event()
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="softforce-beside") as pool, CompileAhead(ahead) as compiling:
+            lane = pool.submit(_model_free_work, cfg, cell, quiet, todo, tune_plant, eval_plant, free_ff, tune_keys, eval_keys,
+                               compiling, stop) if beside else None
+            try:
+                # 1. collect
+                if collected := stage("collect"):
+                    from .collect import CollectConfig, collect, failed_trials, plot_collected, write_collected
 
-                ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant, cell=cfg.cell)
-                logs = collect(ccfg, progress=progress)
-                path = write_collected(out / "data", logs, ccfg)
-                failed = failed_trials(logs, f" of cell {cell.name}")
-                if failed:  # the stage is not finished: no model is trained on a failed simulation
-                    raise SoftforceError(f"collect: {failed}; {path} keeps them to look at")
-                writer.submit(plot_collected, out / "data", logs, path)  # data/tracking.png, data/hysteresis.png, drawn while train runs
-                finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
-                                   "contact_lost_fraction": float(logs["contact_lost"].mean())})
-            data_path = out / stages.load("collect")["path"]
+                    ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant, cell=cfg.cell)
+                    logs = collect(ccfg, progress=progress)
+                    path = write_collected(out / "data", logs, ccfg)
+                    failed = failed_trials(logs, f" of cell {cell.name}")
+                    if failed:  # the stage is not finished: no model is trained on a failed simulation
+                        raise SoftforceError(f"collect: {failed}; {path} keeps them to look at")
+                    writer.submit(plot_collected, out / "data", logs, path)  # data/tracking.png, data/hysteresis.png, drawn while train runs
+                    finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
+                                       "contact_lost_fraction": float(logs["contact_lost"].mean())})
+                data_path = out / stages.load("collect")["path"]
 
-            # 2. train
-            if stage("train"):
-                from .train import run_train
+                # 2. train
+                if stage("train"):
+                    from .train import run_train
 
-                # A train folder left by a run stopped before its collect record reached the disk was trained on
-                # the logs just replaced: start it afresh (otherwise it resumes).
-                summary = run_train([data_path], out / "train", tcfg, progress=progress, draw=writer.submit,
-                                    overwrite=True if collected else None,
-                                    keep_worse=True)  # the study's model, whatever its quality: results.json reports it
-                m = summary["metrics"]
-                finish("train", {"test_mae": float(m["test_mae_mps"]), "test_max_abs_error": float(m["test_max_abs_error_mps"]),
-                                 "model_dir": str(Path(summary["model_dir"]).resolve().relative_to(out.resolve()))})
+                    # A train folder left by a run stopped before its collect record reached the disk was trained on
+                    # the logs just replaced: start it afresh (otherwise it resumes).
+                    summary = run_train([data_path], out / "train", tcfg, progress=progress, draw=writer.submit,
+                                        overwrite=True if collected else None,
+                                        keep_worse=True)  # the study's model, whatever its quality: results.json reports it
+                    m = summary["metrics"]
+                    finish("train", {"test_mae": float(m["test_mae_mps"]), "test_max_abs_error": float(m["test_max_abs_error_mps"]),
+                                     "model_dir": str(Path(summary["model_dir"]).resolve().relative_to(out.resolve()))})
+                early, early_s = lane.result() if lane is not None else ({}, {})
+                if early_s:
+                    timings["beside_collect_and_train"] = round(sum(early_s.values()), 3)  # also in the stages' seconds
+            except BaseException:
+                stop.set()  # the work beside ends after its current part
+                raise
         model_info = stages.load("train")
         ff = trained(model_info["model_dir"])
 
-        # 3. tune the fixed-gain controllers: one batched call per controller, shape and search range
+        # 3. tune the fixed-gain controllers: one batched call per controller, shape and search range. P and PI are
+        # searched with `free_ff` (their feedforward weight is 0): the same bits as with the trained model.
         if stage("tune"):
             search = fixed_cases_fn(tune_plant, cell, False, True)
-            compile_together(_tune_calls(cfg, cell, stages, tune_plant, ff, tune_keys))  # both searches; a no-op if compiled ahead
-            best = {}
-            jobs = [(n, sh) for n in FIXED_GAIN for sh in SHAPES]
-            for name, shape in (tqdm(jobs, desc="tune", unit="search") if progress else jobs):
-                best[f"{name}/{shape}"] = _tune_gains(search, name, shape, cfg.n_candidates, ff, tune_keys)
-            finish("tune", best)
+            if "tune" in early:
+                best = early["tune"]
+            else:
+                compile_together(_tune_calls(cfg, cell, stages, tune_plant, ff, tune_keys))  # both searches; a no-op if compiled ahead
+                best = _tune_fixed(search, MODEL_FREE, cfg.n_candidates, free_ff, tune_keys, progress)
+            best |= _tune_fixed(search, FF_CONTROLLERS, cfg.n_candidates, ff, tune_keys, progress)
+            finish("tune", {f"{n}/{sh}": best[f"{n}/{sh}"] for n in FIXED_GAIN for sh in SHAPES}, early_s.get("tune", 0.0))
         gains = stages.load("tune")
 
         # 4. tune the actor-critic: one batched call per shape
         if stage("tune_ac"):
-            best = {}
-            search = ac_cases_fn(tune_plant, cell, cfg.ac_train_trials, False, True)
-            for shape in (tqdm(SHAPES, desc="tune AC", unit="search") if progress else SHAPES):
-                c = ac_candidates(cfg.n_candidates, cfg.seed + (0 if shape == "sinusoid" else 1))
-                scores, _, _ = search(*_ac_search_args(shape, c, tune_keys))
-                costs = cost(host_scores(scores, shape, 0, cfg.n_candidates))
-                i = int(np.argmin(costs))
-                best[shape] = {k: float(v[i]) for k, v in c.items()} | {"cost": float(costs[i]), "candidates": int(len(costs))}
-            finish("tune_ac", best)
+            best = early["tune_ac"] if "tune_ac" in early else _tune_ac(cfg, cell, tune_plant, tune_keys, progress)
+            finish("tune_ac", best, early_s.get("tune_ac", 0.0))
         ac_best = stages.load("tune_ac")
 
         # 5. evaluate on held-out seeds, old and new references, gains unchanged
@@ -294,8 +310,10 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
             fixed, ac, settings, programs = _evaluate_calls(cfg, cell, eval_plant, gains, ac_best, ff, eval_keys)
             if progress:
                 log(f"[evaluate] {len(fixed)} fixed-gain and {len(ac)} actor-critic cases x {cfg.eval_seeds} seeds on {cfg.eval_plant}")
+            if "evaluate" in early:  # the multi-trial loop ran beside collect and train, with these gains and settings
+                del programs["trials"]
             compile_together(programs.values())  # on a CPU, here in parallel; elsewhere compiled ahead already (a no-op)
-            run = {name: fn(*args) for name, (fn, args) in programs.items()}
+            run = {name: fn(*args) for name, (fn, args) in programs.items()} | ({"trials": early["evaluate"]} if "evaluate" in early else {})
             (f_scores, f_trace), (a_scores, a_trace, a_curve, trial, failed) = run["fixed"], run["trials"]
             cases = [(case, f_scores, f_trace, i) for i, case in enumerate(fixed)] + [(case, a_scores, a_trace, i) for i, case in enumerate(ac)]
             variants = {}
@@ -323,7 +341,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
                 "within_spread": bool(np.all(np.abs(trial_mean - fresh.mean()) <= spread)),
                 "rest_between_trials_s": cell.rest_between_trials_s}}
             atomic_write_npz(traces_path, arrays, compressed=True)
-            finish("evaluate", res)
+            finish("evaluate", res, early_s.get("evaluate", 0.0))
         res = stages.load("evaluate")
 
         # 6. report
@@ -381,18 +399,111 @@ def _evaluate_calls(cfg, cell, plant, gains, ac_best, ff, keys):
     # The AC row is the literal Algorithm 1 (faithful); the searched hyperparameters are a variant.
     settings = {"faithful": AC_FAITHFUL, "searched": ac_best}
     ac = [(v, sh, w) for v in settings for sh in SHAPES for w in WHICH]
-    c_ac = jax.tree_util.tree_map(
-        lambda *a: jnp.concatenate(a),
-        *[ac_candidate_arrays(sh, {k: np.asarray([x]) for k, x in settings[v][sh].items() if k in AC_RANGES}) for v, sh, _ in ac])
-    pi = gains["PI/sinusoid"]
     programs = {  # two independent programs: compiled at once, then run; the second's one time loop serves the
         # actor-critic's episodes and the protocol check's trials (`ac_and_check_fn`)
         "fixed": (fixed_cases_fn(plant, cell, True), (*fixed_case_arrays(jobs), ff, keys)),
-        "trials": (ac_and_check_fn(plant, cell, cfg.ac_train_trials, cfg.protocol_trials, True),
-                   (c_ac, stack_refs([_reference(sh, "old") for _, sh, _ in ac]), stack_refs([_reference(sh, w) for _, sh, w in ac]),
-                    keys, jnp.asarray(pi["kp_mps_per_n"]), jnp.asarray(pi["ki_mps_per_ns"]), _reference("sinusoid", "old"))),
+        "trials": _trials_call(cfg, cell, plant, gains["PI/sinusoid"], ac_best, keys),
     }
     return fixed, ac, settings, programs
+
+
+def _trials_call(cfg, cell, plant, pi, ac_best, keys) -> tuple:
+    """The evaluation's multi-trial program and its arguments: the actor-critic's cases (`_evaluate_calls`'s `ac`,
+    in its order) and the protocol check of the tuned PI `pi` (its ``gains["PI/sinusoid"]``)."""
+    settings = {"faithful": AC_FAITHFUL, "searched": ac_best}
+    ac = [(v, sh, w) for v in settings for sh in SHAPES for w in WHICH]
+    c_ac = jax.tree_util.tree_map(
+        lambda *a: jnp.concatenate(a),
+        *[ac_candidate_arrays(sh, {k: np.asarray([x]) for k, x in settings[v][sh].items() if k in AC_RANGES}) for v, sh, _ in ac])
+    return (ac_and_check_fn(plant, cell, cfg.ac_train_trials, cfg.protocol_trials, True),
+            (c_ac, stack_refs([_reference(sh, "old") for _, sh, _ in ac]), stack_refs([_reference(sh, w) for _, sh, w in ac]),
+             keys, jnp.asarray(pi["kp_mps_per_n"]), jnp.asarray(pi["ki_mps_per_ns"]), _reference("sinusoid", "old")))
+
+
+MODEL_FREE = tuple(n for n in FIXED_GAIN if n not in FF_CONTROLLERS)
+"""The fixed-gain controllers without the feedforward (P, PI): their searches need no model."""
+
+MODEL_FREE_STAGES = ("tune", "tune_ac", "evaluate")
+"""The stages with work that needs neither the logs nor the model (`_model_free_work`)."""
+
+
+def _model_free_ff(tcfg):
+    """The feedforward that P's and PI's searches (feedforward weight 0) run with: an untrained network of `tcfg`'s
+    widths whose output is exactly 0 m/s (zero weights, unit scales) and `tcfg`'s filter.
+
+    With weight 0 the trained model added ``0 * v_ff`` to the command, as this one does, so the searches give the
+    trained model's bits; a model is not needed to run them. Its shapes are the trained model's: one program.
+    """
+    from .. import signal
+    from ..model import NeuralParams
+
+    neural = NeuralParams.template(tcfg.hidden)
+    one = lambda a: jax.device_put(np.ones(a.shape, np.float32))  # noqa: E731
+    neural = dataclasses.replace(neural, x_scale=one(neural.x_scale), y_scale=one(neural.y_scale))
+    return {"neural": neural, "filter": signal.butterworth_coeffs(tcfg.cutoff_hz, CONTROL_RATE_HZ, tcfg.filter_order)}
+
+
+def _searches(jobs, desc, progress, stop):
+    """`jobs` with a tqdm bar if `progress`; none after `stop` (an `threading.Event`, or None) is set."""
+    from tqdm import tqdm
+
+    for job in (tqdm(jobs, desc=desc, unit="search") if progress else jobs):
+        if stop is not None and stop.is_set():
+            return
+        yield job
+
+
+def _tune_fixed(search, names, n_candidates, ff, keys, progress=False, stop=None) -> dict:
+    """The best gains of controllers `names` for every shape (`_tune_gains`), keyed ``"name/shape"``."""
+    jobs = [(n, sh) for n in names for sh in SHAPES]
+    return {f"{n}/{sh}": _tune_gains(search, n, sh, n_candidates, ff, keys) for n, sh in _searches(jobs, "tune", progress, stop)}
+
+
+def _tune_ac(cfg, cell, plant, keys, progress=False, stop=None) -> dict:
+    """The actor-critic's random search, one batched call per shape: the best candidate's settings and cost."""
+    best = {}
+    search = ac_cases_fn(plant, cell, cfg.ac_train_trials, False, True)
+    for shape in _searches(SHAPES, "tune AC", progress, stop):
+        c = ac_candidates(cfg.n_candidates, cfg.seed + (0 if shape == "sinusoid" else 1))
+        scores, _, _ = search(*_ac_search_args(shape, c, keys))
+        costs = cost(host_scores(scores, shape, 0, cfg.n_candidates))
+        i = int(np.argmin(costs))
+        best[shape] = {k: float(v[i]) for k, v in c.items()} | {"cost": float(costs[i]), "candidates": int(len(costs))}
+    return best
+
+
+def _model_free_work(cfg, cell, stages, todo, tune_plant, eval_plant, free_ff, tune_keys, eval_keys, compiling, stop):
+    """What reproduce computes without the logs or the model, for the stages `todo` marks: P's and PI's searches
+    (``"tune"``), the actor-critic's (``"tune_ac"``) and the evaluation's multi-trial loop (``"evaluate"``: the
+    actor-critic's episodes and the protocol check, which read the tuned PI and actor-critic).
+
+    reproduce runs it in a thread while collect and train run (on the host CPU where there is a GPU): the same
+    calls as the stages make, so the same bits. Each program is waited for in `compiling` (a `CompileAhead`) rather
+    than compiled twice; `stop` set (the run failed) ends the work after its current search, and what it returns
+    then is incomplete.
+
+    Returns:
+      ``(results, seconds)``: per stage done here, its part of the result and the seconds it took.
+    """
+    results, seconds = {}, {}
+
+    def part(name, fn, program):
+        compiling.wait_for(program)
+        if not stop.is_set():
+            t = time.time()
+            results[name] = jax.block_until_ready(fn())
+            seconds[name] = time.time() - t
+
+    if todo["tune"]:
+        search = fixed_cases_fn(tune_plant, cell, False, True)
+        part("tune", lambda: _tune_fixed(search, MODEL_FREE, cfg.n_candidates, free_ff, tune_keys, stop=stop), search)
+    if todo["tune_ac"]:
+        part("tune_ac", lambda: _tune_ac(cfg, cell, tune_plant, tune_keys, stop=stop), ac_cases_fn(tune_plant, cell, cfg.ac_train_trials, False, True))
+    if todo["evaluate"] and not stop.is_set():
+        pi = (results["tune"] if "tune" in results else stages.load("tune"))["PI/sinusoid"]
+        fn, args = _trials_call(cfg, cell, eval_plant, pi, results["tune_ac"] if "tune_ac" in results else stages.load("tune_ac"), eval_keys)
+        part("evaluate", lambda: fn(*args), fn)
+    return results, seconds
 
 
 COMPILE_AHEAD_ENV = "SOFTFORCE_COMPILE_AHEAD"
@@ -450,11 +561,7 @@ def _ahead_calls(cfg, cell, out, stages, tune_plant, eval_plant, tcfg, tune_keys
     if stages.done("train"):
         ff = (load_ff or (lambda model_dir: load_feedforward(out / model_dir)))(stages.load("train")["model_dir"])
     else:
-        from .. import signal
-        from ..model import NeuralParams
-
-        ff = {"neural": NeuralParams.template(tcfg.hidden),
-              "filter": signal.butterworth_coeffs(tcfg.cutoff_hz, CONTROL_RATE_HZ, tcfg.filter_order)}
+        ff = _model_free_ff(tcfg)
     calls = _tune_calls(cfg, cell, stages, tune_plant, ff, tune_keys)
     if not stages.done("evaluate", arrays="traces"):
         gains = stages.load("tune") if stages.done("tune") else {
