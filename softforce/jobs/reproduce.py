@@ -16,9 +16,10 @@ finished stages):
    controller saved under ``controllers/`` (`softforce.online.load_controller`).
 
 The work of stages 3 to 5 that needs neither the logs nor the model (P's and PI's searches, the actor-critic's
-search, and the evaluation's multi-trial loop of the actor-critic and the protocol check) runs in a thread
-while stages 1 and 2 run: the same calls, so the same bits, and the stages' seconds in ``timings_s`` count it
-(so they add up to more than the run's wall time). Off the CPU, the programs of stages 3 to 5 also compile
+search, and the evaluation's multi-trial loop of the actor-critic and the protocol check) runs in a background
+thread from the start of stage 1 on, beside stages 1 and 2 and the feedforward's searches: the same calls, so
+the same bits. The stages' seconds in ``timings_s`` count it (``in_background``: its sum), so they add up to
+more than the run's wall time. Off the CPU, the programs of stages 3 to 5 also compile
 while stages 1 and 2 run (`softforce.jit.CompileAhead`: they depend on those stages' shapes, not their values);
 on a CPU, XLA runs stages 1 and 2 on every core (on 2 cores, compiling every program beside them did not pay:
 docs/performance.md). ``SOFTFORCE_COMPILE_AHEAD=1`` compiles ahead on a CPU too (a host with cores to spare),
@@ -174,7 +175,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
       (samples); the tuned gains (m/s per N, m/s per N s) with their search ranges; the cell;
       the protocol check; the findings with their verdicts; the model's test MAE (m/s) and
       the stages' seconds (their plots, drawn by a background `Writer` beside the next stages, not counted; the work
-      run beside collect and train counted in its stage).
+      run in the background counted in its stage).
 
     Raises:
       UsageError: `out_dir` holds a run with another configuration.
@@ -204,7 +205,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
     cell.save(out / "cell.json")
     # One background writer draws the plots and writes the stage records, in order: a stage's plots are drawn
     # while the next stage computes, and its record is on disk only once they are.
-    with Writer() as writer:
+    with Writer() as writer, _Background() as background:
         from ..plots import backend
 
         writer.submit(backend)  # matplotlib's ~1 s import, beside collect's compile
@@ -220,11 +221,13 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
             timings[name] = -time.time()
             return True
 
-        def finish(name, obj, beside_s=0.0):
+        def finish(name, obj, background_s=0.0):
             stages.save(name, obj)
-            timings[name] += time.time() + beside_s
+            timings[name] += time.time() + background_s
+            if background_s:
+                timings["in_background"] = round(timings.get("in_background", 0.0) + background_s, 3)  # also in the stages'
             stages.save("timings", timings)  # a copy, written after the stage's record
-            log(f"[{name}] finished in {timings[name]:.1f} s" + (f" ({beside_s:.1f} s of it beside collect and train)" if beside_s else ""))
+            log(f"[{name}] finished in {timings[name]:.1f} s" + (f" ({background_s:.1f} s of it in the background)" if background_s else ""))
 
         tune_plant, eval_plant = _plant(cfg.tune_plant), _plant(cfg.eval_plant)
         tune_keys, eval_keys = _study_keys(cfg.seed, cfg.tune_seeds, cfg.eval_seeds)
@@ -236,51 +239,42 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
         # The searches' and the evaluation's programs depend on the shapes of collect's and train's results, not on
         # their values: off the CPU they compile while those stages run. On a CPU, XLA runs collect and train on
         # every core, and a compile beside them slowed them 2-3x (docs/performance.md): nothing compiles ahead.
-        # The work that needs neither the logs nor the model runs beside them, in a thread (`_model_free_work`).
+        # The work that needs neither the logs nor the model starts in a background thread, beside them
+        # (`_model_free_work`); each later stage takes its part when it needs it.
         trained = functools.cache(lambda model_dir: load_feedforward(out / model_dir))  # a resumed run reads the model once
         quiet = Stages(out, log=lambda _: None)
         ahead = [] if not compile_ahead else _ahead_calls(
             cfg, cell, out, quiet, tune_plant, eval_plant, tcfg, tune_keys, eval_keys, load_ff=trained)
-        todo = {name: not quiet.done(name, arrays="traces" if name == "evaluate" else None) for name in MODEL_FREE_STAGES}
-        beside = any(todo.values()) and not (quiet.done("collect") and quiet.done("train"))
-        stop = threading.Event()
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="softforce-beside") as pool, CompileAhead(ahead) as compiling:
-            lane = pool.submit(_model_free_work, cfg, cell, quiet, todo, tune_plant, eval_plant, free_ff, tune_keys, eval_keys,
-                               compiling, stop) if beside else None
-            try:
-                # 1. collect
-                if collected := stage("collect"):
-                    from .collect import CollectConfig, collect, failed_trials, plot_collected, write_collected
+        with CompileAhead(ahead) as compiling:
+            if not (quiet.done("collect") and quiet.done("train")):  # work for it to go beside
+                _model_free_work(background, cfg, cell, quiet, tune_plant, eval_plant, free_ff, tune_keys, eval_keys, compiling)
+            # 1. collect
+            if collected := stage("collect"):
+                from .collect import CollectConfig, collect, failed_trials, plot_collected, write_collected
 
-                    ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant, cell=cfg.cell)
-                    logs = collect(ccfg, progress=progress)
-                    path = write_collected(out / "data", logs, ccfg)
-                    failed = failed_trials(logs, f" of cell {cell.name}")
-                    if failed:  # the stage is not finished: no model is trained on a failed simulation
-                        raise SoftforceError(f"collect: {failed}; {path} keeps them to look at")
-                    writer.submit(plot_collected, out / "data", logs, path)  # data/tracking.png, data/hysteresis.png, drawn while train runs
-                    finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
-                                       "contact_lost_fraction": float(logs["contact_lost"].mean())})
-                data_path = out / stages.load("collect")["path"]
+                ccfg = CollectConfig(n_trials=cfg.collect_trials, seed=cfg.seed, plant=cfg.tune_plant, cell=cfg.cell)
+                logs = collect(ccfg, progress=progress)
+                path = write_collected(out / "data", logs, ccfg)
+                failed = failed_trials(logs, f" of cell {cell.name}")
+                if failed:  # the stage is not finished: no model is trained on a failed simulation
+                    raise SoftforceError(f"collect: {failed}; {path} keeps them to look at")
+                writer.submit(plot_collected, out / "data", logs, path)  # data/tracking.png, data/hysteresis.png, drawn while train runs
+                finish("collect", {"path": str(path.relative_to(out)), "samples": int(logs["z"].size),
+                                   "contact_lost_fraction": float(logs["contact_lost"].mean())})
+            data_path = out / stages.load("collect")["path"]
 
-                # 2. train
-                if stage("train"):
-                    from .train import run_train
+            # 2. train
+            if stage("train"):
+                from .train import run_train
 
-                    # A train folder left by a run stopped before its collect record reached the disk was trained on
-                    # the logs just replaced: start it afresh (otherwise it resumes).
-                    summary = run_train([data_path], out / "train", tcfg, progress=progress, draw=writer.submit,
-                                        overwrite=True if collected else None,
-                                        keep_worse=True)  # the study's model, whatever its quality: results.json reports it
-                    m = summary["metrics"]
-                    finish("train", {"test_mae": float(m["test_mae_mps"]), "test_max_abs_error": float(m["test_max_abs_error_mps"]),
-                                     "model_dir": str(Path(summary["model_dir"]).resolve().relative_to(out.resolve()))})
-                early, early_s = lane.result() if lane is not None else ({}, {})
-                if early_s:
-                    timings["beside_collect_and_train"] = round(sum(early_s.values()), 3)  # also in the stages' seconds
-            except BaseException:
-                stop.set()  # the work beside ends after its current part
-                raise
+                # A train folder left by a run stopped before its collect record reached the disk was trained on
+                # the logs just replaced: start it afresh (otherwise it resumes).
+                summary = run_train([data_path], out / "train", tcfg, progress=progress, draw=writer.submit,
+                                    overwrite=True if collected else None,
+                                    keep_worse=True)  # the study's model, whatever its quality: results.json reports it
+                m = summary["metrics"]
+                finish("train", {"test_mae": float(m["test_mae_mps"]), "test_max_abs_error": float(m["test_max_abs_error_mps"]),
+                                 "model_dir": str(Path(summary["model_dir"]).resolve().relative_to(out.resolve()))})
         model_info = stages.load("train")
         ff = trained(model_info["model_dir"])
 
@@ -288,19 +282,20 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
         # searched with `free_ff` (their feedforward weight is 0): the same bits as with the trained model.
         if stage("tune"):
             search = fixed_cases_fn(tune_plant, cell, False, True)
-            if "tune" in early:
-                best = early["tune"]
-            else:
+            if not background.has("tune"):
                 compile_together(_tune_calls(cfg, cell, stages, tune_plant, ff, tune_keys))  # both searches; a no-op if compiled ahead
-                best = _tune_fixed(search, MODEL_FREE, cfg.n_candidates, free_ff, tune_keys, progress)
-            best |= _tune_fixed(search, FF_CONTROLLERS, cfg.n_candidates, ff, tune_keys, progress)
-            finish("tune", {f"{n}/{sh}": best[f"{n}/{sh}"] for n in FIXED_GAIN for sh in SHAPES}, early_s.get("tune", 0.0))
+            best = _tune_fixed(search, FF_CONTROLLERS, cfg.n_candidates, ff, tune_keys, progress)
+            free, free_s = background.get("tune") if background.has("tune") else (
+                _tune_fixed(search, MODEL_FREE, cfg.n_candidates, free_ff, tune_keys, progress), 0.0)
+            best |= free
+            finish("tune", {f"{n}/{sh}": best[f"{n}/{sh}"] for n in FIXED_GAIN for sh in SHAPES}, free_s)
         gains = stages.load("tune")
 
         # 4. tune the actor-critic: one batched call per shape
         if stage("tune_ac"):
-            best = early["tune_ac"] if "tune_ac" in early else _tune_ac(cfg, cell, tune_plant, tune_keys, progress)
-            finish("tune_ac", best, early_s.get("tune_ac", 0.0))
+            best, best_s = background.get("tune_ac") if background.has("tune_ac") else (
+                _tune_ac(cfg, cell, tune_plant, tune_keys, progress), 0.0)
+            finish("tune_ac", best, best_s)
         ac_best = stages.load("tune_ac")
 
         # 5. evaluate on held-out seeds, old and new references, gains unchanged
@@ -310,10 +305,13 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
             fixed, ac, settings, programs = _evaluate_calls(cfg, cell, eval_plant, gains, ac_best, ff, eval_keys)
             if progress:
                 log(f"[evaluate] {len(fixed)} fixed-gain and {len(ac)} actor-critic cases x {cfg.eval_seeds} seeds on {cfg.eval_plant}")
-            if "evaluate" in early:  # the multi-trial loop ran beside collect and train, with these gains and settings
+            if background.has("evaluate"):  # the multi-trial loop runs there, with these gains and settings
                 del programs["trials"]
             compile_together(programs.values())  # on a CPU, here in parallel; elsewhere compiled ahead already (a no-op)
-            run = {name: fn(*args) for name, (fn, args) in programs.items()} | ({"trials": early["evaluate"]} if "evaluate" in early else {})
+            run = {name: fn(*args) for name, (fn, args) in programs.items()}
+            trials_s = 0.0
+            if background.has("evaluate"):
+                run["trials"], trials_s = background.get("evaluate")
             (f_scores, f_trace), (a_scores, a_trace, a_curve, trial, failed) = run["fixed"], run["trials"]
             cases = [(case, f_scores, f_trace, i) for i, case in enumerate(fixed)] + [(case, a_scores, a_trace, i) for i, case in enumerate(ac)]
             variants = {}
@@ -341,7 +339,7 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
                 "within_spread": bool(np.all(np.abs(trial_mean - fresh.mean()) <= spread)),
                 "rest_between_trials_s": cell.rest_between_trials_s}}
             atomic_write_npz(traces_path, arrays, compressed=True)
-            finish("evaluate", res, early_s.get("evaluate", 0.0))
+            finish("evaluate", res, trials_s)
         res = stages.load("evaluate")
 
         # 6. report
@@ -423,10 +421,6 @@ def _trials_call(cfg, cell, plant, pi, ac_best, keys) -> tuple:
 MODEL_FREE = tuple(n for n in FIXED_GAIN if n not in FF_CONTROLLERS)
 """The fixed-gain controllers without the feedforward (P, PI): their searches need no model."""
 
-MODEL_FREE_STAGES = ("tune", "tune_ac", "evaluate")
-"""The stages with work that needs neither the logs nor the model (`_model_free_work`)."""
-
-
 def _model_free_ff(tcfg):
     """The feedforward that P's and PI's searches (feedforward weight 0) run with: an untrained network of `tcfg`'s
     widths whose output is exactly 0 m/s (zero weights, unit scales) and `tcfg`'s filter.
@@ -472,38 +466,83 @@ def _tune_ac(cfg, cell, plant, keys, progress=False, stop=None) -> dict:
     return best
 
 
-def _model_free_work(cfg, cell, stages, todo, tune_plant, eval_plant, free_ff, tune_keys, eval_keys, compiling, stop):
-    """What reproduce computes without the logs or the model, for the stages `todo` marks: P's and PI's searches
-    (``"tune"``), the actor-critic's (``"tune_ac"``) and the evaluation's multi-trial loop (``"evaluate"``: the
-    actor-critic's episodes and the protocol check, which read the tuned PI and actor-critic).
+class _Background:
+    """Parts of a run's work, run one after the other in one thread while the caller goes on; `get` waits for one.
 
-    reproduce runs it in a thread while collect and train run (on the host CPU where there is a GPU): the same
-    calls as the stages make, so the same bits. Each program is waited for in `compiling` (a `CompileAhead`) rather
-    than compiled twice; `stop` set (the run failed) ends the work after its current search, and what it returns
-    then is incomplete.
+    A context manager: leaving the block waits for the parts; an exception leaving it sets `stop` (which the
+    parts read between their searches), drops the parts not begun and waits for the one under way (XLA cannot
+    stop a program midway).
 
-    Returns:
-      ``(results, seconds)``: per stage done here, its part of the result and the seconds it took.
+    Examples:
+      >>> with _Background() as bg:
+      ...     bg.submit("double", lambda: 2 * 21)
+      ...     result, seconds = bg.get("double")
+      >>> result, bg.has("double"), bg.has("other")
+      (42, True, False)
     """
-    results, seconds = {}, {}
 
-    def part(name, fn, program):
-        compiling.wait_for(program)
-        if not stop.is_set():
+    def __init__(self):
+        self.stop = threading.Event()
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="softforce-background")
+        self._parts = {}
+
+    def submit(self, name: str, fn) -> None:
+        """Queue part `name`: ``fn()``, its arrays waited for, and its seconds."""
+        def timed():
             t = time.time()
-            results[name] = jax.block_until_ready(fn())
-            seconds[name] = time.time() - t
+            return jax.block_until_ready(fn()), time.time() - t
 
-    if todo["tune"]:
-        search = fixed_cases_fn(tune_plant, cell, False, True)
-        part("tune", lambda: _tune_fixed(search, MODEL_FREE, cfg.n_candidates, free_ff, tune_keys, stop=stop), search)
-    if todo["tune_ac"]:
-        part("tune_ac", lambda: _tune_ac(cfg, cell, tune_plant, tune_keys, stop=stop), ac_cases_fn(tune_plant, cell, cfg.ac_train_trials, False, True))
-    if todo["evaluate"] and not stop.is_set():
-        pi = (results["tune"] if "tune" in results else stages.load("tune"))["PI/sinusoid"]
-        fn, args = _trials_call(cfg, cell, eval_plant, pi, results["tune_ac"] if "tune_ac" in results else stages.load("tune_ac"), eval_keys)
-        part("evaluate", lambda: fn(*args), fn)
-    return results, seconds
+        self._parts[name] = self._pool.submit(timed)
+
+    def has(self, name: str) -> bool:
+        """Whether part `name` was queued."""
+        return name in self._parts
+
+    def get(self, name: str):
+        """``(result, seconds)`` of part `name`, once it is done (its exception, if it raised one)."""
+        return self._parts[name].result()
+
+    def __enter__(self) -> "_Background":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.stop.set()
+        self._pool.shutdown(wait=True, cancel_futures=exc_type is not None)
+
+
+def _model_free_work(background, cfg, cell, stages, tune_plant, eval_plant, free_ff, tune_keys, eval_keys, compiling):
+    """Queue in `background` what reproduce computes without the logs or the model, for the stages not done in
+    `stages`: P's and PI's searches (``"tune"``), the actor-critic's (``"tune_ac"``) and the evaluation's
+    multi-trial loop (``"evaluate"``: the actor-critic's episodes and the protocol check, which read the tuned
+    PI and actor-critic).
+
+    They run while collect and train run (on the host CPU where there is a GPU), and on while the stages after
+    them run: the same calls as the stages make, so the same bits. Each program is waited for in `compiling` (a
+    `CompileAhead`) rather than compiled twice.
+    """
+    stop = background.stop
+
+    def search(name, program, fn):
+        def part():
+            compiling.wait_for(program)
+            return fn()
+        background.submit(name, part)
+
+    if not stages.done("tune"):
+        fixed = fixed_cases_fn(tune_plant, cell, False, True)
+        search("tune", fixed, lambda: _tune_fixed(fixed, MODEL_FREE, cfg.n_candidates, free_ff, tune_keys, stop=stop))
+    if not stages.done("tune_ac"):
+        search("tune_ac", ac_cases_fn(tune_plant, cell, cfg.ac_train_trials, False, True),
+               lambda: _tune_ac(cfg, cell, tune_plant, tune_keys, stop=stop))
+    if not stages.done("evaluate", arrays="traces"):
+        def trials():  # after the parts above in this one thread: theirs are done
+            pi = (background.get("tune")[0] if background.has("tune") else stages.load("tune"))["PI/sinusoid"]
+            ac_best = background.get("tune_ac")[0] if background.has("tune_ac") else stages.load("tune_ac")
+            fn, args = _trials_call(cfg, cell, eval_plant, pi, ac_best, eval_keys)
+            compiling.wait_for(fn)
+            return fn(*args)
+        background.submit("evaluate", trials)
 
 
 COMPILE_AHEAD_ENV = "SOFTFORCE_COMPILE_AHEAD"
