@@ -67,7 +67,8 @@ def main() -> None:
     t0 = time.perf_counter()
     res = reproduce(args.out, SCALES[args.scale], progress=False, log=log)
     total = time.perf_counter() - t0
-    walls = dict(res["timings_s"])
+    walls = {k: v for k, v in res["timings_s"].items() if k != "background"}  # the run's own thread
+    background = res["timings_s"].get("background", {})  # parts of stages run in reproduce's background thread
     walls["setup"] = round(marks[0][1] - t0, 3) if marks else None
     walls["report"] = round(t0 + total - marks[-1][1], 3) if marks and marks[-1][0] == "report" else None
     rows = {}
@@ -77,7 +78,7 @@ def main() -> None:
         comp = sum(v for k, v in d.items() if k.endswith("_s"))
         rows[name] = {"wall_s": walls.get(name), "compile_s": round(comp, 2)} | {k: round(v, 2) for k, v in d.items()}
     report = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "scale": args.scale,
-              "total_s": round(total, 1), "date": time.strftime("%Y-%m-%d"), "stages": rows}
+              "total_s": round(total, 1), "date": time.strftime("%Y-%m-%d"), "stages": rows, "background_s": background}
     print(json.dumps(report, indent=1))
     if args.json:
         with open(args.json, "w") as f:

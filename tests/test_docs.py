@@ -373,7 +373,7 @@ def resolve(record: dict) -> dict:
         return record
     data = json.loads((ROOT / record["source"]).read_text(encoding="utf-8"))
     value = _pick(data, record["path"])
-    seconds = sum(value.values()) if isinstance(value, dict) else float(value)
+    seconds = sum(v for v in value.values() if not isinstance(v, dict)) if isinstance(value, dict) else float(value)  # a dict: its numbers (not reproduce's "background")
     out = dict(record, seconds=seconds)
     for key in ("machine", "date"):
         if f"{key}_path" in record:

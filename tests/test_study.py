@@ -273,7 +273,7 @@ def test_the_work_in_the_background_gives_the_in_order_runs_bits(copy_of_tiny_st
     from softforce.jobs import reproduce as rp
 
     want = json.loads((tiny_study / "results.json").read_text())
-    assert want["timings_s"]["in_background"] > 0  # the suite's run did work in the background
+    assert set(want["timings_s"]["background"]) == {"tune", "tune_ac", "evaluate"}  # the suite's run did work in the background
     run = copy_of_tiny_study(tmp_path / "run")
     for name in ("tune.json", "tune_ac.json", "evaluate.json", "traces.npz", "timings.json"):
         (run / "stages" / name).unlink()
@@ -281,7 +281,7 @@ def test_the_work_in_the_background_gives_the_in_order_runs_bits(copy_of_tiny_st
     res = rp.reproduce(run, rp.SCALES["tiny"], progress=False, log=lines.append)
     assert sum("done earlier, skipped" in line for line in lines) == 2, lines
     assert not any("in the background" in line for line in lines), lines
-    assert "in_background" not in res["timings_s"]
+    assert "background" not in res["timings_s"]
     res.pop("timings_s"), want.pop("timings_s")
     assert json.loads(json.dumps(res)) == want
     assert (run / "stages" / "traces.npz").read_bytes() == (tiny_study / "stages" / "traces.npz").read_bytes()

@@ -18,8 +18,8 @@ finished stages):
 The work of stages 3 to 5 that needs neither the logs nor the model (P's and PI's searches, the actor-critic's
 search, and the evaluation's multi-trial loop of the actor-critic and the protocol check) runs in a background
 thread from the start of stage 1 on, beside stages 1 and 2 and the feedforward's searches: the same calls, so
-the same bits. The stages' seconds in ``timings_s`` count it (``in_background``: its sum), so they add up to
-more than the run's wall time. Off the CPU, the programs of stages 3 to 5 also compile
+the same bits. ``timings_s`` gives each stage's seconds in the run's own thread and, under ``background``, the
+seconds of each stage's part in the background thread (its waits for compiles ahead included). Off the CPU, the programs of stages 3 to 5 also compile
 while stages 1 and 2 run (`softforce.jit.CompileAhead`: they depend on those stages' shapes, not their values);
 on a CPU, XLA runs stages 1 and 2 on every core (on 2 cores, compiling every program beside them did not pay:
 docs/performance.md). ``SOFTFORCE_COMPILE_AHEAD=1`` compiles ahead on a CPU too (a host with cores to spare),
@@ -174,8 +174,8 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
       MSE (N^2, mean, std and per seed), contact losses, failed trials and (steps) transitions
       (samples); the tuned gains (m/s per N, m/s per N s) with their search ranges; the cell;
       the protocol check; the findings with their verdicts; the model's test MAE (m/s) and
-      the stages' seconds (their plots, drawn by a background `Writer` beside the next stages, not counted; the work
-      run in the background counted in its stage).
+      the stages' seconds (their plots, drawn by a background `Writer` beside the next stages, not counted; under
+      ``background``, the stages' parts run in the background thread).
 
     Raises:
       UsageError: `out_dir` holds a run with another configuration.
@@ -223,11 +223,11 @@ def reproduce(out_dir, cfg: ReproduceConfig = ReproduceConfig(), *, progress: bo
 
         def finish(name, obj, background_s=0.0):
             stages.save(name, obj)
-            timings[name] += time.time() + background_s
-            if background_s:
-                timings["in_background"] = round(timings.get("in_background", 0.0) + background_s, 3)  # also in the stages'
+            timings[name] += time.time()
+            if background_s:  # the stage's part done in the background thread, beside the run's other work
+                timings.setdefault("background", {})[name] = round(background_s, 3)
             stages.save("timings", timings)  # a copy, written after the stage's record
-            log(f"[{name}] finished in {timings[name]:.1f} s" + (f" ({background_s:.1f} s of it in the background)" if background_s else ""))
+            log(f"[{name}] finished in {timings[name]:.1f} s" + (f", and {background_s:.1f} s in the background" if background_s else ""))
 
         tune_plant, eval_plant = _plant(cfg.tune_plant), _plant(cfg.eval_plant)
         tune_keys, eval_keys = _study_keys(cfg.seed, cfg.tune_seeds, cfg.eval_seeds)

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Session 17's device call: `softforce reproduce --scale paper` of the sixteenth session's final code (d0a7e03,
-# .whl/ab/s16f.tar.gz) and of this session's code, whose work that needs neither the logs nor the model runs beside
+# .whl/ab/s16f.tar.gz) and of this session's code (d2ed8ae), whose work that needs neither the logs nor the model runs beside
 # collect and train (.whl/ab/s17.tar.gz): each cold on its own empty cache, then each warm on its cache into a new
 # folder, alternated (benchmarks/gpu_ab_reproduce.sh); compare.py over the output folders (every leaf of
 # results.json, traces.npz). Usage (repo root, on the device): bash docs/results/gpu_s17/run_s17.sh "$OUT"
