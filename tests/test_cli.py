@@ -83,6 +83,43 @@ def test_reproduce_resumes_finished_stages(tiny_run, capsys, monkeypatch):
     assert before == after
 
 
+def _in_order(tiny_study, run, monkeypatch, stages):
+    """The tiny study resumed after train with `stages` undone: those run in order (no background thread), the plots
+    (not compared) not drawn. Its results and traces must be the tiny study's, whose run did them in the background."""
+    import softforce.jobs.reproduce as rp
+
+    want = json.loads((tiny_study / "results.json").read_text())
+    assert set(want["timings_s"]["background"]) == {"tune", "tune_ac", "evaluate"}  # the suite's run did work in the background
+    shutil.copytree(tiny_study, run, ignore=shutil.ignore_patterns(".softforce.lock"))
+    for name in (*(f"{s}.json" for s in stages), "timings.json") + (("traces.npz",) if "evaluate" in stages else ()):
+        (run / "stages" / name).unlink()
+    monkeypatch.setattr(rp, "write_plots", lambda *a, **k: None)
+    lines = []
+    res = rp.reproduce(run, rp.SCALES["tiny"], progress=False, log=lines.append)
+    assert sum("done earlier, skipped" in line for line in lines) == 5 - len(stages), lines
+    assert not any("in the background" in line for line in lines) and "background" not in res["timings_s"], lines
+    res.pop("timings_s"), want.pop("timings_s")
+    assert json.loads(json.dumps(res)) == want
+    assert (run / "stages" / "traces.npz").read_bytes() == (tiny_study / "stages" / "traces.npz").read_bytes()
+
+
+def test_the_actor_critics_search_in_the_background_gives_the_in_order_runs_bits(tiny_study, tmp_path, monkeypatch):
+    """A fresh run (the suite's tiny study) runs P's and PI's searches, the actor-critic's search and the
+    evaluation's multi-trial loop in a background thread, beside collect and train. The actor-critic's search
+    done again in order gives the same result. The e2e tier does all three again in order
+    (`test_the_work_in_the_background_gives_the_in_order_runs_bits`); here also
+    `tests/test_study.py::test_p_and_pi_are_searched_without_the_model_to_the_trained_models_bits`."""
+    _in_order(tiny_study, tmp_path / "run", monkeypatch, ("tune_ac",))
+
+
+@pytest.mark.e2e
+def test_the_work_in_the_background_gives_the_in_order_runs_bits(tiny_study, tmp_path, monkeypatch):
+    """P's and PI's searches, the actor-critic's and the evaluation's multi-trial loop, run in the tiny study's
+    background thread, done again in order: the same results and traces, bit for bit (7-11 s: in the e2e tier;
+    the fast suite's stand-in is `test_the_actor_critics_search_in_the_background_gives_the_in_order_runs_bits`)."""
+    _in_order(tiny_study, tmp_path / "run", monkeypatch, ("tune", "tune_ac", "evaluate"))
+
+
 def test_reproduce_refuses_other_config(tiny_run, capsys):
     assert main(["reproduce", "--out", str(tiny_run), "--scale", "tiny", "--seed", "3"]) == 2
     assert "holds a reproduce run with other settings" in capsys.readouterr().err

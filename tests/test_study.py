@@ -266,27 +266,6 @@ def test_p_and_pi_are_searched_without_the_model_to_the_trained_models_bits(tiny
             np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]), err_msg=f"{name}: {k}")
 
 
-def test_the_work_in_the_background_gives_the_in_order_runs_bits(copy_of_tiny_study, tiny_study, tmp_path):
-    """A fresh run (the suite's tiny study) runs P's and PI's searches, the actor-critic's search and the
-    evaluation's multi-trial loop in a background thread, beside collect and train. Resumed after train, a run
-    does them in order, in the stages: the same results and traces, bit for bit."""
-    from softforce.jobs import reproduce as rp
-
-    want = json.loads((tiny_study / "results.json").read_text())
-    assert set(want["timings_s"]["background"]) == {"tune", "tune_ac", "evaluate"}  # the suite's run did work in the background
-    run = copy_of_tiny_study(tmp_path / "run")
-    for name in ("tune.json", "tune_ac.json", "evaluate.json", "traces.npz", "timings.json"):
-        (run / "stages" / name).unlink()
-    lines = []
-    res = rp.reproduce(run, rp.SCALES["tiny"], progress=False, log=lines.append)
-    assert sum("done earlier, skipped" in line for line in lines) == 2, lines
-    assert not any("in the background" in line for line in lines), lines
-    assert "background" not in res["timings_s"]
-    res.pop("timings_s"), want.pop("timings_s")
-    assert json.loads(json.dumps(res)) == want
-    assert (run / "stages" / "traces.npz").read_bytes() == (tiny_study / "stages" / "traces.npz").read_bytes()
-
-
 @pytest.mark.e2e
 def test_a_run_that_compiles_ahead_gives_the_same_bits(tiny_study, tmp_path):
     """Off the CPU, reproduce compiles its searches and evaluation while collect and train run. Forced on here, on
