@@ -188,6 +188,11 @@ class CompileAhead:
         for t in self._threads:
             t.join()
 
+    @property
+    def cancelled(self) -> bool:
+        """Whether `cancel` was called (an exception left the block)."""
+        return self._stop.is_set()
+
     def wait_for(self, fn) -> None:
         """Block until the calls of `fn` (the same object) are compiled, or will not be (cancelled); at once if none.
 

@@ -298,7 +298,7 @@ def test_wait_for_waits_for_its_own_programs_compile_only(monkeypatch):
             raise RuntimeError("collect failed")
     t = time.perf_counter()
     ahead.wait_for(second)  # cancelled before its compile began
-    assert time.perf_counter() - t < 0.1 and done.count(second) == 1
+    assert time.perf_counter() - t < 0.1 and done.count(second) == 1 and ahead.cancelled
     sj.CompileAhead([(first, ())], max_workers=0).wait_for(first)  # compiles nothing: nothing to wait for
 
 

@@ -112,6 +112,34 @@ def test_the_actor_critics_search_in_the_background_gives_the_in_order_runs_bits
     _in_order(tiny_study, tmp_path / "run", monkeypatch, ("tune_ac",))
 
 
+def test_a_failed_collect_stops_the_background_work(tmp_path, monkeypatch):
+    """When collect fails, the background thread ends after the search under way: no further search, no
+    actor-critic search, no evaluation loop; the run's error is the collect's."""
+    import time
+
+    import softforce.jobs.collect as collect_job
+    import softforce.jobs.reproduce as rp
+
+    calls = []
+
+    def slow_search(*args):
+        calls.append(args[1:3])
+        time.sleep(0.3)
+        return {"kp_mps_per_n": 1e-3, "ki_mps_per_ns": 0.0}
+
+    def failed_collect(*args, **kwargs):
+        time.sleep(0.1)  # the background's first search is under way
+        raise RuntimeError("the arm stopped")
+
+    monkeypatch.setattr(rp, "_tune_gains", slow_search)
+    monkeypatch.setattr(rp, "_tune_ac", lambda *a, **k: calls.append("ac"))
+    monkeypatch.setattr(rp, "_trials_call", lambda *a, **k: calls.append("trials"))
+    monkeypatch.setattr(collect_job, "collect", failed_collect)
+    with pytest.raises(RuntimeError, match="the arm stopped"):
+        rp.reproduce(tmp_path / "run", rp.SCALES["tiny"], progress=False, log=lambda *_: None)
+    assert calls == [("P", "sinusoid")], calls
+
+
 @pytest.mark.e2e
 def test_the_work_in_the_background_gives_the_in_order_runs_bits(tiny_study, tmp_path, monkeypatch):
     """P's and PI's searches, the actor-critic's and the evaluation's multi-trial loop, run in the tiny study's

@@ -19,8 +19,9 @@ The work of stages 3 to 5 that needs neither the logs nor the model (P's and PI'
 search, and the evaluation's multi-trial loop of the actor-critic and the protocol check) runs in a background
 thread from the start of stage 1 on, beside stages 1 and 2 and the feedforward's searches: the same calls, so
 the same bits. ``timings_s`` gives each stage's seconds in the run's own thread and, under ``background``, the
-seconds of each stage's part in the background thread (its waits for compiles ahead included). Off the CPU, the programs of stages 3 to 5 also compile
-while stages 1 and 2 run (`softforce.jit.CompileAhead`: they depend on those stages' shapes, not their values);
+seconds of each stage's part in the background thread (its waits for compiles ahead included).
+
+Off the CPU, the programs of stages 3 to 5 also compile while stages 1 and 2 run (`softforce.jit.CompileAhead`: they depend on those stages' shapes, not their values);
 on a CPU, XLA runs stages 1 and 2 on every core (on 2 cores, compiling every program beside them did not pay:
 docs/performance.md). ``SOFTFORCE_COMPILE_AHEAD=1`` compiles ahead on a CPU too (a host with cores to spare),
 ``=0`` nowhere; the results are the same bits.
@@ -421,6 +422,7 @@ def _trials_call(cfg, cell, plant, pi, ac_best, keys) -> tuple:
 MODEL_FREE = tuple(n for n in FIXED_GAIN if n not in FF_CONTROLLERS)
 """The fixed-gain controllers without the feedforward (P, PI): their searches need no model."""
 
+
 def _model_free_ff(tcfg):
     """The feedforward that P's and PI's searches (feedforward weight 0) run with: an untrained network of `tcfg`'s
     widths whose output is exactly 0 m/s (zero weights, unit scales) and `tcfg`'s filter.
@@ -519,14 +521,14 @@ def _model_free_work(background, cfg, cell, stages, tune_plant, eval_plant, free
 
     They run while collect and train run (on the host CPU where there is a GPU), and on while the stages after
     them run: the same calls as the stages make, so the same bits. Each program is waited for in `compiling` (a
-    `CompileAhead`) rather than compiled twice.
+    `CompileAhead`) rather than compiled twice; none runs once `compiling` is cancelled (the run failed).
     """
     stop = background.stop
 
     def search(name, program, fn):
         def part():
             compiling.wait_for(program)
-            return fn()
+            return None if compiling.cancelled else fn()
         background.submit(name, part)
 
     if not stages.done("tune"):
@@ -541,7 +543,7 @@ def _model_free_work(background, cfg, cell, stages, tune_plant, eval_plant, free
             ac_best = background.get("tune_ac")[0] if background.has("tune_ac") else stages.load("tune_ac")
             fn, args = _trials_call(cfg, cell, eval_plant, pi, ac_best, eval_keys)
             compiling.wait_for(fn)
-            return fn(*args)
+            return None if compiling.cancelled else fn(*args)
         background.submit("evaluate", trials)
 
 
