@@ -9,21 +9,14 @@
 set -uo pipefail
 OLD=${1:?old checkout}; NEW=${2:?new checkout}; ROUNDS=${3:-2}
 REF=$(mktemp -d)
+COMPARE=$(cd "$(dirname "$0")/../docs/results/gpu_s10" && pwd)
 same() {  # results.json of $1 against the first run's
   [ -f "$REF/results.json" ] || { cp "$1/results.json" "$REF/results.json"; echo "    results: the reference"; return; }
-  python3 - "$REF/results.json" "$1/results.json" <<'PY'
+  python3 - "$REF/results.json" "$1/results.json" "$COMPARE" <<'PY'
 import json, sys
-def flat(x, p=""):
-    if isinstance(x, dict):
-        for k, v in x.items():
-            yield from flat(v, f"{p}/{k}")
-    elif isinstance(x, list):
-        for i, v in enumerate(x):
-            yield from flat(v, f"{p}[{i}]")
-    else:
-        yield p, x
-a, b = ({k: v for k, v in flat(json.load(open(f))) if not k.startswith("/timings_s")} for f in sys.argv[1:])
-diff = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k) and not (a.get(k) != a.get(k) and b.get(k) != b.get(k)))
+sys.path.insert(0, sys.argv[3])
+from compare import leaf_diff  # docs/results/gpu_s10/compare.py: the leaf comparison of the GPU records
+_, diff = leaf_diff(*(json.load(open(f)) for f in sys.argv[1:3]))
 print("    results: same" if not diff else f"    results: {len(diff)} leaves differ: {diff[:5]}")
 PY
 }

@@ -3,7 +3,7 @@
 Usage: python compare.py NAME=DIR [NAME=DIR ...]   (the first is the reference for the leaf diffs)
 Prints, per run, the controller rows of results.json, then for each later run vs the first and for every
 pair: results.json byte-for-byte (cmp) and leaf by leaf (timings_s left out), and which output files differ
-(sha256 of every file but the plots).
+(sha256 of every file but the plots). `leaf_diff` is also benchmarks/ab_reproduce.sh's comparison.
 """
 import hashlib, json, os, sys
 
@@ -16,6 +16,13 @@ def flat(x, p=""):
             yield from flat(v, f"{p}[{i}]")
     else:
         yield p, x
+
+def leaf_diff(ra, rb):
+    """(every leaf path, the paths that differ) of two results dicts, timings_s left out; NaN equals NaN."""
+    fa, fb = ({k: v for k, v in flat(r) if not k.startswith("/timings_s/")} for r in (ra, rb))
+    keys = sorted(set(fa) | set(fb))
+    same = lambda x, y: x == y or (isinstance(x, float) and isinstance(y, float) and x != x and y != y)  # noqa: E731
+    return keys, [k for k in keys if k not in fa or k not in fb or not same(fa[k], fb[k])]
 
 def load(d):
     try:
@@ -42,7 +49,7 @@ def rows(name, r):
               f" new {g(s.get('new',{}).get('mse'))} (fail {g(s.get('new',{}).get('fail_fraction'))});"
               f" step old {g(t.get('old',{}).get('transition_mean'))} new {g(t.get('new',{}).get('transition_mean'))}")
     print("   verdicts:", {k: v.get("verdict") for k, v in r.get("findings", {}).items()})
-    print("   timings_s:", {k: round(v, 1) for k, v in r.get("timings_s", {}).items()})
+    print("   timings_s:", {k: round(v, 1) if isinstance(v, (int, float)) else v for k, v in r.get("timings_s", {}).items()})
 
 def hashes(d):
     out = {}
@@ -58,10 +65,8 @@ def compare(a, da, ra, b, db, rb):
     if ra is None or rb is None:
         print(f"-- {b} vs {a}: cannot compare (missing results.json)"); return
     same_bytes = open(os.path.join(da, "results.json"), "rb").read() == open(os.path.join(db, "results.json"), "rb").read()
-    ra = dict(ra); rb = dict(rb); ra.pop("timings_s", None); rb.pop("timings_s", None)
+    keys, diff = leaf_diff(ra, rb)
     fa, fb = dict(flat(ra)), dict(flat(rb))
-    keys = sorted(set(fa) | set(fb))
-    diff = [k for k in keys if fa.get(k, "<missing>") != fb.get(k, "<missing>")]
     num = [abs(fa[k] - fb[k]) / max(abs(fa[k]), 1e-30) for k in diff
            if isinstance(fa.get(k), (int, float)) and isinstance(fb.get(k), (int, float)) and not isinstance(fa.get(k), bool)]
     print(f"-- {b} vs {a}: results.json bytes {'IDENTICAL' if same_bytes else 'differ'};"
@@ -74,11 +79,12 @@ def compare(a, da, ra, b, db, rb):
     bad = [f for f in files if ha.get(f) != hb.get(f)]
     print(f"     files (no png): {len(files)}, differ: {len(bad)}: {bad[:40]}")
 
-runs = [a.split("=", 1) for a in sys.argv[1:]]
-res = {n: load(d) for n, d in runs}
-for n, _ in runs:
-    rows(n, res[n])
-for i in range(len(runs)):
-    for j in range(i + 1, len(runs)):
-        (a, da), (b, db) = runs[i], runs[j]
-        compare(a, da, res[a], b, db, res[b])
+if __name__ == "__main__":
+    runs = [a.split("=", 1) for a in sys.argv[1:]]
+    res = {n: load(d) for n, d in runs}
+    for n, _ in runs:
+        rows(n, res[n])
+    for i in range(len(runs)):
+        for j in range(i + 1, len(runs)):
+            (a, da), (b, db) = runs[i], runs[j]
+            compare(a, da, res[a], b, db, res[b])
