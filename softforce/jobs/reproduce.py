@@ -395,9 +395,7 @@ def _evaluate_calls(cfg, cell, plant, gains, ac_best, ff, keys):
     fixed = [(n, sh, w) for n in FIXED_GAIN for sh in SHAPES for w in WHICH]
     jobs = [(n, [gains[f"{n}/{sh}"]["kp_mps_per_n"]], [gains[f"{n}/{sh}"]["ki_mps_per_ns"]], _reference(sh, w))
             for n, sh, w in fixed]
-    # The AC row is the literal Algorithm 1 (faithful); the searched hyperparameters are a variant.
-    settings = {"faithful": AC_FAITHFUL, "searched": ac_best}
-    ac = [(v, sh, w) for v in settings for sh in SHAPES for w in WHICH]
+    settings, ac = _ac_cases(ac_best)
     programs = {  # two independent programs: compiled at once, then run; the second's one time loop serves the
         # actor-critic's episodes and the protocol check's trials (`ac_and_check_fn`)
         "fixed": (fixed_cases_fn(plant, cell, True), (*fixed_case_arrays(jobs), ff, keys)),
@@ -406,11 +404,17 @@ def _evaluate_calls(cfg, cell, plant, gains, ac_best, ff, keys):
     return fixed, ac, settings, programs
 
 
-def _trials_call(cfg, cell, plant, pi, ac_best, keys) -> tuple:
-    """The evaluation's multi-trial program and its arguments: the actor-critic's cases (`_evaluate_calls`'s `ac`,
-    in its order) and the protocol check of the tuned PI `pi` (its ``gains["PI/sinusoid"]``)."""
+def _ac_cases(ac_best):
+    """The evaluation's actor-critic settings by variant and its cases ``(variant, shape, which)``: the AC row is the
+    literal Algorithm 1 (faithful); the searched hyperparameters `ac_best` are a variant."""
     settings = {"faithful": AC_FAITHFUL, "searched": ac_best}
-    ac = [(v, sh, w) for v in settings for sh in SHAPES for w in WHICH]
+    return settings, [(v, sh, w) for v in settings for sh in SHAPES for w in WHICH]
+
+
+def _trials_call(cfg, cell, plant, pi, ac_best, keys) -> tuple:
+    """The evaluation's multi-trial program and its arguments: the actor-critic's cases (`_ac_cases`, in their
+    order) and the protocol check of the tuned PI `pi` (its ``gains["PI/sinusoid"]``)."""
+    settings, ac = _ac_cases(ac_best)
     c_ac = jax.tree_util.tree_map(
         lambda *a: jnp.concatenate(a),
         *[ac_candidate_arrays(sh, {k: np.asarray([x]) for k, x in settings[v][sh].items() if k in AC_RANGES}) for v, sh, _ in ac])
